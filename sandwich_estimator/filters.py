@@ -1,0 +1,304 @@
+"""Estimators for the backlash sandwich system (numpy only, no ROS).
+
+``mkf``        switched model (eq. 13), measurement update on every sample (the default)
+``mkf_paper``  exactly as printed: the update gated by Φ of eq. (14), only in the memory zone
+``kf``         the paper's conventional baseline: no switching, backlash ignored (v = o)
+``oracle``     a linear KF told the true zone and the true v[k−1] (simulation only)
+
+Every estimator processes sample k (input u_k, measurement y_k) in the order of DESIGN §2:
+
+1. (``mkf_paper`` only) the gate Φ: update only if the zone of the prior x̂[k|k−1] is 2;
+2. the Joseph-form update with y_k gives x̂[k|k], P[k|k];
+3. the zone i_k and v̂_k from ô_k = C1 x̂1[k|k], ô[k−1], v̂[k−1] (DESIGN §1 rules);
+4. the prediction x̂[k+1|k] = A_i x̂[k|k] + B u_k + η_i(v̂[k−1]), P = A_i P A_iᵀ + Q.
+
+A sample whose measurement is missing (None or NaN) is a predict-only step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol, Sequence
+
+import numpy as np
+
+from .errors import ConfigError
+from .model import ZONE_MEMORY, SandwichModel, backlash_step, covariance_matrix
+
+#: The paper's estimators; more register themselves in :data:`ESTIMATORS`.
+PAPER_FILTERS = ('mkf', 'mkf_paper', 'kf')
+
+
+class StepResult(NamedTuple):
+    """What one sample gives: the posterior and how it was reached."""
+
+    x: np.ndarray            #: x̂[k|k], the estimate after the update with y_k
+    P: np.ndarray            #: P[k|k]
+    zone: int                #: i_k, the zone used for the prediction k → k+1 (0: none)
+    v: float                 #: v̂_k, the estimated backlash output
+    innovation: float        #: y_k − C x̂[k|k−1] (NaN without a measurement)
+    innovation_var: float    #: S = C P[k|k−1] Cᵀ + R
+    updated: bool            #: whether the measurement update ran
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A whole sequence of :class:`StepResult`, stacked."""
+
+    x: np.ndarray               #: (N, n)
+    P: np.ndarray               #: (N, n, n)
+    zone: np.ndarray            #: (N,) int
+    v: np.ndarray               #: (N,)
+    innovation: np.ndarray      #: (N,)
+    innovation_var: np.ndarray  #: (N,)
+    updated: np.ndarray         #: (N,) bool
+
+    @property
+    def nis(self) -> np.ndarray:
+        """Normalised innovation squared ν² / S per sample (NaN where no measurement)."""
+        return self.innovation ** 2 / self.innovation_var
+
+    @classmethod
+    def stack(cls, steps: Sequence[StepResult], n: int) -> RunResult:
+        if not steps:
+            return cls(np.zeros((0, n)), np.zeros((0, n, n)), np.zeros(0, dtype=np.int64),
+                       np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool))
+        return cls(
+            x=np.array([s.x for s in steps]),
+            P=np.array([s.P for s in steps]),
+            zone=np.array([s.zone for s in steps], dtype=np.int64),
+            v=np.array([s.v for s in steps]),
+            innovation=np.array([s.innovation for s in steps]),
+            innovation_var=np.array([s.innovation_var for s in steps]),
+            updated=np.array([s.updated for s in steps], dtype=bool),
+        )
+
+
+class Truth(NamedTuple):
+    """What the oracle is told at sample k: the true zone i_k and the true v[k−1]."""
+
+    zone: int
+    v_prev: float
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def kalman_update(
+    x: np.ndarray, P: np.ndarray, y: float, C: np.ndarray, R: float
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Scalar-measurement Kalman update in Joseph form.
+
+    Returns ``(x⁺, P⁺, ν, S)``.
+    """
+    PCt = P @ C                               # P Cᵀ
+    S = float(C @ PCt) + R                    # S = C P Cᵀ + R
+    K = PCt / S                               # K = P Cᵀ S⁻¹
+    nu = y - float(C @ x)                     # ν = y − C x
+    x_new = x + K * nu                        # x⁺ = x + K ν
+    IKC = np.eye(x.shape[0]) - np.outer(K, C)  # I − K C
+    P_new = IKC @ P @ IKC.T + R * np.outer(K, K)  # P⁺ = (I − K C) P (I − K C)ᵀ + K R Kᵀ
+    return x_new, P_new, nu, S
+
+
+def kalman_predict(
+    x: np.ndarray, P: np.ndarray, A: np.ndarray, b: np.ndarray, Q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """x⁻ = A x + b (b = B u + η), P⁻ = A P Aᵀ + Q."""
+    return A @ x + b, A @ P @ A.T + Q
+
+
+def innovation(x: np.ndarray, P: np.ndarray, y: float, C: np.ndarray, R: float) -> tuple[float, float]:
+    """ν = y − C x, S = C P Cᵀ + R, without updating."""
+    return y - float(C @ x), float(C @ P @ C) + R
+
+
+# --------------------------------------------------------------------------- the estimators
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The filter's own noise and start; each ``None`` takes the model's value.
+
+    Q: scalar (·I), diagonal list or full matrix; P0 likewise; R a number > 0.
+    """
+
+    Q: Any = None
+    R: float | None = None
+    x0: Any = None
+    P0: Any = None
+
+    def resolve(self, model: SandwichModel) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+        n = model.n
+        Q = model.Q if self.Q is None else covariance_matrix(self.Q, 'Q', n)
+        if self.R is None:
+            R = model.R
+        else:
+            if isinstance(self.R, bool) or not isinstance(self.R, (int, float)) or not (
+                    math.isfinite(self.R) and self.R > 0):
+                msg = f'R: expected a finite number > 0, found {self.R!r}'
+                raise ConfigError(msg)
+            R = float(self.R)
+        if self.x0 is None:
+            x0 = np.array(model.x0, dtype=float)
+        else:
+            x0 = np.array(self.x0, dtype=float).reshape(-1)
+            if x0.shape != (n,) or not np.all(np.isfinite(x0)):
+                msg = f'x0: expected {n} finite numbers, found {self.x0!r}'
+                raise ConfigError(msg)
+        P0 = model.P0 if self.P0 is None else covariance_matrix(self.P0, 'P0', n, definite=True)
+        return np.array(Q), R, x0, np.array(P0)
+
+
+class Estimator(Protocol):
+    """What every estimator offers (what the nodes and the bag tools call)."""
+
+    name: str
+    model: SandwichModel
+
+    def reset(self) -> None: ...
+
+    def step(self, u: float, y: float | None, truth: Truth | None = None) -> StepResult: ...
+
+    def run(self, u: np.ndarray, y: np.ndarray, truth: Any = None) -> RunResult: ...
+
+
+def _missing(y: float | None) -> bool:
+    return y is None or not math.isfinite(y)
+
+
+class SwitchedKalmanFilter:
+    """The paper's estimators over one switched-linear structure.
+
+    ``mode`` is one of ``mkf``, ``mkf_paper``, ``kf``, ``oracle``.  The state between
+    samples is the prior x̂[k|k−1], P[k|k−1], ô[k−1] and v̂[k−1].
+    """
+
+    MODES = ('mkf', 'mkf_paper', 'kf', 'oracle')
+
+    def __init__(self, model: SandwichModel, mode: str = 'mkf',
+                 config: FilterConfig | None = None) -> None:
+        if mode not in self.MODES:
+            msg = f'filter: expected one of {", ".join(self.MODES)}, found {mode!r}'
+            raise ConfigError(msg)
+        self.name = mode
+        self.model = model
+        self.config = config or FilterConfig()
+        self.Q, self.R, self.x0, self.P0 = self.config.resolve(model)
+        self.reset()
+
+    # state ----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to x̂[0|−1] = x̂0, P = P0, ô[−1] = C1 x̂1[0|−1], v̂[−1] = 0."""
+        m = self.model
+        self.x = self.x0.copy()
+        self.P = self.P0.copy()
+        self.o_prev = float(m.C1 @ self.x[:m.n1])
+        self.v_prev = 0.0
+        self.k = 0
+
+    @property
+    def prior(self) -> tuple[np.ndarray, np.ndarray]:
+        """x̂[k|k−1], P[k|k−1] for the next sample k."""
+        return self.x.copy(), self.P.copy()
+
+    def _zone(self, x: np.ndarray) -> tuple[int, float, float]:
+        """(i, v̂, ô) from the estimate x via the backlash rules."""
+        m = self.model
+        bl = m.backlash
+        o = float(m.C1 @ x[:m.n1])
+        zone, v = backlash_step(o, self.o_prev, self.v_prev, bl.m1, bl.m2, bl.D1, bl.D2)
+        return zone, v, o
+
+    # one sample ----------------------------------------------------------------------
+    def step(self, u: float, y: float | None, truth: Truth | None = None) -> StepResult:
+        m = self.model
+        x, P = self.x, self.P
+        have_y = not _missing(y)
+        # 1. the gate Φ of eq. (14): update only where the prior's zone is the memory zone
+        do_update = have_y
+        if have_y and self.name == 'mkf_paper':
+            do_update = self._zone(x)[0] == ZONE_MEMORY
+        # 2. the measurement update
+        if do_update:
+            assert y is not None
+            x, P, nu, S = kalman_update(x, P, float(y), m.C, self.R)
+        elif have_y:
+            assert y is not None
+            nu, S = innovation(x, P, float(y), m.C, self.R)
+        else:
+            nu, S = math.nan, float(m.C @ P @ m.C) + self.R
+        # 3. zone i_k and v̂_k; 4. the prediction
+        if self.name == 'kf':
+            zone = 0
+            o = float(m.C1 @ x[:m.n1])
+            v = o                                   # v = o: the backlash ignored
+            A = m.A_kf                              # A21 = B22 C1, η = 0
+            b = m.B * u                             # b = B u
+        else:
+            if self.name == 'oracle':
+                if truth is None:
+                    msg = 'oracle: needs the true zone and v[k−1] at every step'
+                    raise ConfigError(msg)
+                zone, v_prev = int(truth.zone), float(truth.v_prev)
+                o = float(m.C1 @ x[:m.n1])
+                bl = m.backlash
+                v = (bl.m1 * (o - bl.D1) if zone == 1 else         # v = m1 (ô − D1)
+                     bl.m2 * (o + bl.D2) if zone == 3 else v_prev)  # v = m2 (ô + D2) | v[k−1]
+            else:
+                zone, v, o = self._zone(x)
+                v_prev = self.v_prev
+            A = m.A[zone]                           # A_i
+            b = m.B * u + m.eta(zone, v_prev)       # b = B u + η_i(v[k−1])
+        result = StepResult(x.copy(), P.copy(), zone, v, nu, S, do_update)
+        self.x, self.P = kalman_predict(x, P, A, b, self.Q)  # x̂[k+1|k], P[k+1|k]
+        self.o_prev = o
+        self.v_prev = v
+        self.k += 1
+        return result
+
+    # whole sequence ------------------------------------------------------------------
+    def run(self, u: np.ndarray, y: np.ndarray, truth: Any = None) -> RunResult:
+        """Step through a whole sequence from the current state.
+
+        For ``oracle``, ``truth`` is ``(zone, v)``: the true zone and backlash output per
+        sample; v[k−1] is taken from it with v[−1] = 0.
+        """
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if u.shape != y.shape or u.ndim != 1:
+            msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
+            raise ValueError(msg)
+        truths: list[Truth | None] = [None] * len(u)
+        if self.name == 'oracle':
+            if truth is None:
+                msg = 'oracle: needs truth=(zone, v) arrays'
+                raise ConfigError(msg)
+            zones, v_true = (np.asarray(a) for a in truth)
+            v_prev = np.concatenate([[0.0], v_true[:-1]])
+            truths = [Truth(int(z), float(vp)) for z, vp in zip(zones, v_prev)]
+            if self.k > 0:
+                msg = 'oracle: run() starts from a reset filter'
+                raise ConfigError(msg)
+        steps = [self.step(float(uk), float(yk), tk) for uk, yk, tk in zip(u, y, truths)]
+        return RunResult.stack(steps, self.model.n)
+
+
+#: name → factory(model, config) for every estimator the product offers
+ESTIMATORS: dict[str, Any] = {
+    mode: (lambda model, config=None, _mode=mode: SwitchedKalmanFilter(model, _mode, config))
+    for mode in SwitchedKalmanFilter.MODES
+}
+
+#: estimators that see only u and y (not the oracle), usable live
+PRACTICAL = ('mkf', 'mkf_paper', 'kf')
+
+
+def make_estimator(name: str, model: SandwichModel, config: FilterConfig | None = None) -> Estimator:
+    """An estimator by name (``mkf``, ``mkf_paper``, ``kf``, ``oracle``)."""
+    if name not in ESTIMATORS:
+        msg = f'filter: expected one of {", ".join(ESTIMATORS)}, found {name!r}'
+        raise ConfigError(msg)
+    est: Estimator = ESTIMATORS[name](model, config)
+    return est
