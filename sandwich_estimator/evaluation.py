@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .errors import ConfigError
 from .filters import ESTIMATORS, FilterConfig, make_estimator
 from .model import SandwichModel, excitation_input
 from .plant import simulate
@@ -97,14 +98,14 @@ def compare(
     """
     if samples <= burn_in:
         msg = f'samples: expected more than burn_in={burn_in}, found {samples}'
-        raise ValueError(msg)
+        raise ConfigError(msg)
     names = list(estimators or ESTIMATORS)
     if 'oracle' not in names:
         names.append('oracle')
     for name in names:
         if name not in ESTIMATORS:
             msg = f'estimator: expected one of {", ".join(ESTIMATORS)}, found {name!r}'
-            raise ValueError(msg)
+            raise ConfigError(msg)
     model = model.with_noise(Q=Q, R=R)
     kind = excitation or model.excitation
     u = excitation_input(kind, samples)

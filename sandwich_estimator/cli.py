@@ -1,0 +1,126 @@
+"""The ``sandwich`` command: subcommands parse their arguments, call the core and print.
+
+Each subcommand lives in a function ``cmd_<name>(args) -> int``; errors the user can fix
+print one ``ERROR: ...`` line and return a non-zero code, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Callable, Sequence
+
+from .errors import SandwichError
+
+#: name → (help, add_arguments, run); filled by :func:`command`
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None],
+                          Callable[[argparse.Namespace], int]]] = {}
+
+
+def command(name: str, help: str, add_arguments: Callable[[argparse.ArgumentParser], None]):
+    def register(func: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        COMMANDS[name] = (help, add_arguments, func)
+        return func
+    return register
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        msg = f'expected an integer > 0, found {text}'
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
+def _seeds(text: str) -> list[int]:
+    """``0-4`` or ``0,1,2`` or ``7``."""
+    try:
+        if '-' in text.strip('-'):
+            lo, hi = text.split('-', 1)
+            return list(range(int(lo), int(hi) + 1))
+        return [int(s) for s in text.split(',') if s]
+    except ValueError as err:
+        msg = f'expected seeds like 0-4 or 0,1,2, found {text!r}'
+        raise argparse.ArgumentTypeError(msg) from err
+
+
+def _compare_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--model', default='xaxis', help='built-in model name or model file (default xaxis)')
+    p.add_argument('--excitation', choices=('square_sine', 'sine'), default=None,
+                   help="input signal (default: the model's: square_sine, sine for paper_sim)")
+    p.add_argument('--q', type=float, default=None, help="process noise Q = q·I (default the model's)")
+    p.add_argument('--r', type=float, default=None, help="measurement noise R (default the model's)")
+    p.add_argument('--seeds', type=_seeds, default=list(range(5)), help='seeds, e.g. 0-4 (default)')
+    p.add_argument('--samples', type=_positive_int, default=None,
+                   help='samples per run (default 3000; 2000 for paper_sim)')
+    p.add_argument('--burn-in', type=int, default=200, help='samples dropped from the RMSE (200)')
+    p.add_argument('--filters', default=None,
+                   help='comma-separated estimators (default: all); the oracle is always added')
+    p.add_argument('--json', action='store_true', help='print a JSON object instead of a table')
+
+
+@command('compare', 'Monte Carlo RMSE of every estimator against the simulated truth', _compare_args)
+def cmd_compare(args: argparse.Namespace) -> int:
+    from .evaluation import compare
+    from .model import load_model
+
+    model = load_model(args.model)
+    samples = args.samples or (2000 if model.name == 'paper_sim' else 3000)
+    filters = args.filters.split(',') if args.filters else None
+    result = compare(model, estimators=filters, excitation=args.excitation, Q=args.q, R=args.r,
+                     seeds=args.seeds, samples=samples, burn_in=args.burn_in)
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+    else:
+        print(f'model {result.model}, excitation {result.excitation}, Q = {result.Q}·I, '
+              f'R = {result.R}, seeds {",".join(map(str, result.seeds))}, '
+              f'{result.samples} samples, burn-in {result.burn_in}')
+        print(result.table())
+        print('ratio: RMS over the L2 states divided by the oracle\'s (told the true zones).')
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='sandwich',
+        description='State estimation for backlash sandwich systems (Li, Tan, Dong, Li 2016).')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND')
+    sub.required = True
+    for name, (help_text, add_arguments, func) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_arguments(p)
+        p.set_defaults(func=func)
+    return parser
+
+
+def _load_commands() -> None:
+    """Import the modules that register further subcommands (optional parts)."""
+    import importlib
+
+    for module in ('sandwich_estimator.cli_bags', 'sandwich_estimator.cli_live',
+                   'sandwich_estimator.bench', 'sandwich_estimator.identify'):
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    _load_commands()
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except SandwichError as err:
+        print(f'ERROR: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
