@@ -303,6 +303,20 @@ def _positive(value: Any, key: str) -> float:
     return float(value)
 
 
+#: the keys each section of a model file may hold (DESIGN §4)
+_SECTION_KEYS = {'L1': ('A', 'B', 'C'), 'L2': ('A', 'B', 'C'),
+                 'backlash': ('m1', 'm2', 'D1', 'D2'), 'noise': ('Q', 'R'), 'initial': ('x', 'P')}
+
+
+def _check_keys(sec: Mapping[str, Any], key: str) -> None:
+    """A misspelt key inside a section is an error, not silently ignored."""
+    known = _SECTION_KEYS[key]
+    unknown = sorted(set(map(str, sec)) - set(known))
+    if unknown:
+        msg = f'{key}.{unknown[0]}: unknown key (expected {", ".join(known)})'
+        raise ModelError(msg)
+
+
 def _section(data: Mapping[str, Any], key: str) -> Mapping[str, Any]:
     if key not in data:
         msg = f'{key}: missing'
@@ -311,6 +325,7 @@ def _section(data: Mapping[str, Any], key: str) -> Mapping[str, Any]:
     if not isinstance(sec, Mapping):
         msg = f'{key}: expected a mapping, found {type(sec).__name__}'
         raise ModelError(msg)
+    _check_keys(sec, key)
     return sec
 
 
@@ -353,6 +368,7 @@ def model_from_dict(data: Any, *, default_name: str = 'model') -> SandwichModel:
     if not isinstance(initial, Mapping):
         msg = f'initial: expected a mapping, found {type(initial).__name__}'
         raise ModelError(msg)
+    _check_keys(initial, 'initial')
     name = data.get('name', default_name)
     if not isinstance(name, str) or not name:
         msg = f'name: expected a non-empty string, found {name!r}'

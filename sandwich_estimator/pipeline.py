@@ -20,7 +20,8 @@ from .filters import ESTIMATORS, Estimator, FilterConfig, StepResult, make_estim
 from .model import SandwichModel
 
 #: reasons a sample is not used as it came (keys of :attr:`EstimationPipeline.rejected`)
-REJECT_REASONS = ('bad_velocity', 'bad_voltage', 'old_stamp', 'duplicate_stamp', 'zero_stamp')
+REJECT_REASONS = ('bad_velocity', 'bad_voltage', 'old_stamp', 'duplicate_stamp', 'zero_stamp',
+                  'unhealthy')
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,8 @@ class EstimationPipeline:
         self.last_u = u
         self.steps += 1
         if result.updated and result.innovation_var > 0:
-            self.nis_sum += result.innovation ** 2 / result.innovation_var
+            # ν²/S as a product: `ν ** 2` raises OverflowError for a huge (corrupt) ν
+            self.nis_sum += result.innovation * result.innovation / result.innovation_var
             self.nis_count += 1
         return Output(stamp_ns, result, rejected)
 
