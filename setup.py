@@ -49,7 +49,8 @@ setup(
             'mypy',
             *ros_requires,
         ],
-        'bench': ['filterpy'],
+        'fast': ['numba>=0.60'],
+        'bench': ['filterpy', 'numba>=0.60'],
     },
     entry_points={
         'console_scripts': [

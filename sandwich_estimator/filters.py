@@ -18,6 +18,7 @@ A sample whose measurement is missing (None or NaN) is a predict-only step.
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, Sequence
 
@@ -99,6 +100,7 @@ def kalman_update(
     x_new = x + K * nu                        # x⁺ = x + K ν
     IKC = np.eye(x.shape[0]) - np.outer(K, C)  # I − K C
     P_new = IKC @ P @ IKC.T + R * np.outer(K, K)  # P⁺ = (I − K C) P (I − K C)ᵀ + K R Kᵀ
+    P_new = 0.5 * (P_new + P_new.T)           # P⁺ = (P⁺ + P⁺ᵀ)/2: rounding breaks symmetry
     return x_new, P_new, nu, S
 
 
@@ -106,7 +108,8 @@ def kalman_predict(
     x: np.ndarray, P: np.ndarray, A: np.ndarray, b: np.ndarray, Q: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """x⁻ = A x + b (b = B u + η), P⁻ = A P Aᵀ + Q."""
-    return A @ x + b, A @ P @ A.T + Q
+    P_new = A @ P @ A.T + Q                   # P⁻ = A P Aᵀ + Q
+    return A @ x + b, 0.5 * (P_new + P_new.T)  # symmetrised against rounding
 
 
 def innovation(x: np.ndarray, P: np.ndarray, y: float, C: np.ndarray, R: float) -> tuple[float, float]:
@@ -178,7 +181,7 @@ class SwitchedKalmanFilter:
     MODES = ('mkf', 'mkf_paper', 'kf', 'oracle')
 
     def __init__(self, model: SandwichModel, mode: str = 'mkf',
-                 config: FilterConfig | None = None) -> None:
+                 config: FilterConfig | None = None, *, reference: bool = False) -> None:
         if mode not in self.MODES:
             msg = f'filter: expected one of {", ".join(self.MODES)}, found {mode!r}'
             raise ConfigError(msg)
@@ -186,15 +189,75 @@ class SwitchedKalmanFilter:
         self.model = model
         self.config = config or FilterConfig()
         self.Q, self.R, self.x0, self.P0 = self.config.resolve(model)
+        # reference=True: the plain numpy code below for step and run (what the fast
+        # kernels of sandwich_estimator.fast are tested against, to 1e-12).  Otherwise
+        # step runs generated scalar code (up to fast.MAX_SCALAR_ORDER states) and run the
+        # compiled whole-sequence loop (numba) or, without numba, the scalar code's loop.
+        self.reference = reference
+        self._s: tuple[float, ...] = ()
+        self._attach_kernels()
         self.reset()
 
+    def _attach_kernels(self) -> None:
+        """Build the fast kernels (not pickled; rebuilt on unpickling)."""
+        from . import fast
+        self._spec = fast.KernelSpec.of(self.model, self.Q, self.R)
+        self._scalar = (None if self.reference or self.model.n > fast.MAX_SCALAR_ORDER
+                        else fast.ScalarKernel(self._spec, self.name))
+        self._slot = fast._BLOCK_SLOTS
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        for key in ('step', '_scalar', '_spec', '_mv', '_bx', '_bP'):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._attach_kernels()
+
     # state ----------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """x̂[k|k−1] (with the scalar kernel a fresh copy: assign to change it)."""
+        if self._scalar is None:
+            return self._x
+        return self._scalar.state_x(self._s)
+
+    @x.setter
+    def x(self, value: np.ndarray) -> None:
+        if self._scalar is None:
+            self._x = value
+        else:
+            x = np.asarray(value, dtype=float).reshape(self.model.n)
+            self._s = tuple(x.tolist()) + self._s[self.model.n:]
+
+    @property
+    def P(self) -> np.ndarray:
+        """P[k|k−1] (with the scalar kernel a fresh copy, taken symmetric: assign to change it)."""
+        if self._scalar is None:
+            return self._P
+        return self._scalar.state_P(self._s)
+
+    @P.setter
+    def P(self, value: np.ndarray) -> None:
+        if self._scalar is None:
+            self._P = value
+        else:
+            n = self.model.n
+            P = np.asarray(value, dtype=float).reshape(n, n)
+            self._s = self._s[:n] + self._scalar.pack_state(np.zeros(n), P)[n:]
+
     def reset(self) -> None:
         """Back to x̂[0|−1] = x̂0, P = P0, ô[−1] = C1 x̂1[0|−1], v̂[−1] = 0."""
         m = self.model
-        self.x = self.x0.copy()
-        self.P = self.P0.copy()
-        self.o_prev = float(m.C1 @ self.x[:m.n1])
+        if self._scalar is not None:
+            self._s = self._scalar.pack_state(self.x0, self.P0)
+            self.o_prev = self._scalar.o_of(self.x0)  # summed as the kernels do: Δô = 0 exact
+        else:
+            self.x = self.x0.copy()
+            self.P = self.P0.copy()
+            self.o_prev = float(m.C1 @ self.x0[:m.n1])
         self.v_prev = 0.0
         self.k = 0
 
@@ -213,6 +276,18 @@ class SwitchedKalmanFilter:
 
     # one sample ----------------------------------------------------------------------
     def step(self, u: float, y: float | None, truth: Truth | None = None) -> StepResult:
+        """One sample in the DESIGN §2 order: gate, update with y_k, zone, prediction."""
+        kern = self._scalar
+        if kern is not None:
+            fast_step = kern.step                     # generated and compiled on first use
+            if type(self).step is SwitchedKalmanFilter.step:
+                # bound to this instance from now on: no dispatch on every sample
+                self.step = types.MethodType(fast_step, self)  # type: ignore[method-assign]
+            return fast_step(self, u, y, truth)
+        return self._reference_step(u, y, truth)
+
+    def _reference_step(self, u: float, y: float | None, truth: Truth | None = None) -> StepResult:
+        """The reference step: the pure numpy functions above."""
         m = self.model
         x, P = self.x, self.P
         have_y = not _missing(y)
@@ -263,26 +338,62 @@ class SwitchedKalmanFilter:
         """Step through a whole sequence from the current state.
 
         For ``oracle``, ``truth`` is ``(zone, v)``: the true zone and backlash output per
-        sample; v[k−1] is taken from it with v[−1] = 0.
+        sample; v[k−1] is taken from it with v[−1] = 0.  Unless ``reference``, one kernel
+        call of :mod:`sandwich_estimator.fast` does the whole sequence (the same numbers as
+        stepping, bit for bit); non-finite inputs take the reference path.
         """
         u = np.asarray(u, dtype=float)
         y = np.asarray(y, dtype=float)
         if u.shape != y.shape or u.ndim != 1:
             msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
             raise ValueError(msg)
-        truths: list[Truth | None] = [None] * len(u)
+        zones = v_prev = None
         if self.name == 'oracle':
             if truth is None:
                 msg = 'oracle: needs truth=(zone, v) arrays'
                 raise ConfigError(msg)
             zones, v_true = (np.asarray(a) for a in truth)
             v_prev = np.concatenate([[0.0], v_true[:-1]])
-            truths = [Truth(int(z), float(vp)) for z, vp in zip(zones, v_prev)]
             if self.k > 0:
                 msg = 'oracle: run() starts from a reset filter'
                 raise ConfigError(msg)
+        if not self.reference and self._fast_run_ok(u, zones, v_prev):
+            return self._fast_run(u, y, zones, v_prev)
+        truths: list[Truth | None] = [None] * len(u)
+        if zones is not None and v_prev is not None:
+            truths = [Truth(int(z), float(vp)) for z, vp in zip(zones, v_prev)]
         steps = [self.step(float(uk), float(yk), tk) for uk, yk, tk in zip(u, y, truths)]
         return RunResult.stack(steps, self.model.n)
+
+    def _fast_run_ok(self, u: np.ndarray, zones: Any, v_prev: Any) -> bool:
+        """Whether a fast whole-sequence kernel applies (else the reference loop runs)."""
+        from . import fast
+        if not len(u) or not np.all(np.isfinite(u)):
+            return False                 # a non-finite input: the reference's NaN propagation
+        if self._scalar is None and not fast.have_numba():
+            return False                 # many states and no numba: numpy is faster
+        if zones is None:
+            return True
+        if zones.shape != u.shape or v_prev.shape != u.shape or zones.dtype.kind not in 'iuf':
+            return False
+        with np.errstate(invalid='ignore'):
+            z = zones.astype(np.int64)
+        return bool(np.all((z >= 1) & (z <= 3)) and np.all(np.isfinite(zones)))
+
+    def _fast_run(self, u: np.ndarray, y: np.ndarray, zones: Any, v_prev: Any) -> RunResult:
+        """The whole sequence in one kernel call (numba, else the scalar loop); state advanced."""
+        from . import fast
+        x, o_prev = self.x, self.o_prev
+        if self._scalar is None and o_prev == float(self.model.C1 @ x[:self.model.n1]):
+            o_prev = fast.c1_dot(self._spec, x)   # ô[k−1] of this very prior: the kernel's sum
+        out = fast.run_sequence(
+            self._spec, self.name, x, self.P, o_prev, self.v_prev, u, y,
+            zones=None if zones is None else zones.astype(np.int64), v_true_prev=v_prev,
+            backend='auto' if self._scalar is not None else 'numba', scalar=self._scalar)
+        self.x, self.P = out.x, out.P
+        self.o_prev, self.v_prev = out.o_prev, out.v_prev
+        self.k += len(u)
+        return out.result
 
 
 #: name → factory(model, config) for every estimator the product offers
@@ -291,8 +402,24 @@ ESTIMATORS: dict[str, Any] = {
     for mode in SwitchedKalmanFilter.MODES
 }
 
+
+def _lazy_factory(module: str, attr: str) -> Any:
+    """A factory that imports ``sandwich_estimator.<module>`` on first use (no import cycle)."""
+    def factory(model: SandwichModel, config: FilterConfig | None = None) -> Any:
+        import importlib
+        return getattr(importlib.import_module(f'{__package__}.{module}'), attr)(model, config)
+    factory.__name__ = f'make_{attr}'
+    return factory
+
+
+# Estimators beyond the paper (issue 7): v as a state, interacting multiple models,
+# and the particle-filter yardstick (offline reference, not meant for live use).
+ESTIMATORS['mkf_aug'] = _lazy_factory('augmented', 'make_mkf_aug')
+ESTIMATORS['imm'] = _lazy_factory('imm', 'make_imm')
+ESTIMATORS['pf'] = _lazy_factory('particle', 'make_pf')
+
 #: estimators that see only u and y (not the oracle), usable live
-PRACTICAL = ('mkf', 'mkf_paper', 'kf')
+PRACTICAL = ('mkf', 'mkf_paper', 'kf', 'mkf_aug', 'imm')
 
 
 def make_estimator(name: str, model: SandwichModel, config: FilterConfig | None = None) -> Estimator:

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from itertools import accumulate
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from .errors import ConfigError
-from .filters import ESTIMATORS, Estimator, FilterConfig, StepResult, make_estimator
+from . import fast
+from .filters import ESTIMATORS, Estimator, FilterConfig, StepResult, SwitchedKalmanFilter, make_estimator
 from .model import SandwichModel
 
 #: reasons a sample is not used as it came (keys of :attr:`EstimationPipeline.rejected`)
@@ -57,6 +60,59 @@ class Output(NamedTuple):
     stamp_ns: int
     result: StepResult
     rejected: str | None    #: why the sample's measurement or input was not used, else None
+
+
+#: codes of :attr:`Batch.rejected` (0: the sample was used as it came)
+BATCH_REJECTED = (None, 'bad_velocity', 'bad_voltage')
+
+#: clean stretches shorter than this go through :meth:`EstimationPipeline.process` anyway
+#: (the whole-sequence call costs more than a few steps)
+MIN_STRETCH = 16
+
+
+class Counters(NamedTuple):
+    """The pipeline's counters at one moment (what ``/diagnostics`` reports)."""
+
+    filter: str
+    samples: int
+    steps: int
+    gaps: int
+    lost: int
+    resets: int
+    rejected: dict[str, int]
+    nis_sum: float
+    nis_count: int
+
+    @property
+    def skipped(self) -> int:
+        return sum(self.rejected.values())
+
+    @property
+    def mean_nis(self) -> float:
+        return self.nis_sum / self.nis_count if self.nis_count else math.nan
+
+
+class Batch(NamedTuple):
+    """What :meth:`EstimationPipeline.process_many` gives: one row per returned estimate.
+
+    Row r is what :meth:`~EstimationPipeline.process` returns for sample ``index[r]`` of
+    the block (samples that return None have no row).
+    """
+
+    index: np.ndarray           #: (m,) int64 positions in the block
+    stamp_ns: np.ndarray        #: (m,) int64
+    x: np.ndarray               #: (m, n) x̂[k|k]
+    P: np.ndarray               #: (m, n, n) P[k|k]
+    zone: np.ndarray            #: (m,) int64
+    v: np.ndarray               #: (m,)
+    innovation: np.ndarray      #: (m,)
+    innovation_var: np.ndarray  #: (m,)
+    updated: np.ndarray         #: (m,) bool
+    rejected: np.ndarray        #: (m,) int8 codes into :data:`BATCH_REJECTED`
+    snapshots: list[Counters]   #: the counters after each requested position
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
 
 
 class EstimationPipeline:
@@ -146,9 +202,189 @@ class EstimationPipeline:
             self.nis_count += 1
         return Output(stamp_ns, result, rejected)
 
-    def _healthy(self, r: StepResult) -> bool:
-        """Finite state and covariance, P symmetric and without negative eigenvalues."""
-        if not (np.all(np.isfinite(r.x)) and np.all(np.isfinite(r.P)) and math.isfinite(r.v)):
+    # ------------------------------------------------------------------ whole blocks
+    def counters(self) -> Counters:
+        """A snapshot of the counters."""
+        return Counters(self.config.filter, self.samples, self.steps, self.gaps, self.lost,
+                        self.resets, dict(self.rejected), self.nis_sum, self.nis_count)
+
+    def _whole_sequence_ok(self) -> bool:
+        """Whether the estimator's ``run`` is its ``step`` in a loop, bit for bit: the paper's
+        filters with the generated scalar step (up to ``fast.MAX_SCALAR_ORDER`` states), whose
+        whole-sequence loops do the same operations in the same order.  Other estimators
+        (and larger models, whose step is the numpy reference) take every sample alone."""
+        est = self.estimator
+        return (type(est) is SwitchedKalmanFilter and est.name in ('mkf', 'mkf_paper', 'kf')
+                and getattr(est, '_scalar', None) is not None)
+
+    def process_many(self, stamp_ns: Any, u: Any, velocity: Any,
+                     snapshots: Sequence[int] = ()) -> Batch:
+        """:meth:`process` over a block of samples, in order, giving the same estimates, state
+        and counters; ``snapshots``: positions after which to record :meth:`counters`.
+
+        Stretches that :meth:`process` would take without any special case (stamp > 0 and
+        one sample time after the previous one, within ``gap_factor``; finite input and
+        measurement) go to the estimator's whole-sequence ``run``, the same arithmetic as
+        its ``step`` (see :mod:`.fast`); an unhealthy result inside one sends the stretch
+        back to where it occurred, so the reset happens as in :meth:`process`.  Everything
+        else is :meth:`process` itself.
+        """
+        stamps = np.ascontiguousarray(stamp_ns, dtype=np.int64).reshape(-1)
+        us = np.ascontiguousarray(u, dtype=float).reshape(-1)
+        vel = np.ascontiguousarray(velocity, dtype=float).reshape(-1)
+        N = stamps.shape[0]
+        if us.shape != (N,) or vel.shape != (N,):
+            msg = f'process_many: expected arrays of one length, found {N}, {us.shape}, {vel.shape}'
+            raise ValueError(msg)
+        n = self.model.n
+        ys = vel * self.model.velocity_scale               # what process computes per sample
+        out_x = np.empty((N, n))
+        out_P = np.empty((N, n, n))
+        out_z = np.empty(N, dtype=np.int64)
+        out_v = np.empty(N)
+        out_nu = np.empty(N)
+        out_S = np.empty(N)
+        out_upd = np.empty(N, dtype=bool)
+        out_rej = np.zeros(N, dtype=np.int8)
+        have = np.zeros(N, dtype=bool)
+        snaps = sorted(int(p) for p in snapshots if 0 <= int(p) < N)
+        taken: list[Counters] = []
+        si = 0                                             # next snapshot to take
+
+        def snap_through(last: int) -> None:
+            """Snapshots at positions ≤ last, with the counters as they are now."""
+            nonlocal si
+            while si < len(snaps) and snaps[si] <= last:
+                taken.append(self.counters())
+                si += 1
+
+        def one(k: int) -> None:
+            o = self.process(int(stamps[k]), float(us[k]), float(vel[k]))
+            if o is not None:
+                r = o.result
+                out_x[k] = r.x
+                out_P[k] = r.P
+                out_z[k] = r.zone
+                out_v[k] = r.v
+                out_nu[k] = r.innovation
+                out_S[k] = r.innovation_var
+                out_upd[k] = r.updated
+                out_rej[k] = BATCH_REJECTED.index(o.rejected)
+                have[k] = True
+            snap_through(k)
+
+        k = 0
+        if self._whole_sequence_ok() and N >= MIN_STRETCH:
+            period = self.period_ns
+            limit = self.config.gap_factor * period
+            good = (stamps > 0) & np.isfinite(us) & np.isfinite(ys)
+            d = stamps[1:] - stamps[:-1]
+            with np.errstate(invalid='ignore', over='ignore'):
+                steps = np.rint(d / period)
+            # a step that process takes as it comes: later, and not a gap (|d| < 2⁵² keeps
+            # the float tests exact, as process's int/float ones are)
+            plain = (d > 0) & (d < 2 ** 52) & ~((d > limit) & (steps > 1))
+            follows = np.zeros(N, dtype=bool)              # sample k is clean after sample k−1
+            follows[1:] = good[1:] & plain
+            breaks = np.flatnonzero(~follows)              # where a clean stretch must stop
+            while k < N:
+                if good[k] and self._takes_plainly(int(stamps[k])):
+                    j = int(breaks[np.searchsorted(breaks, k, side='right')]) if (
+                        breaks.size and breaks[-1] > k) else N
+                    if j - k >= MIN_STRETCH:
+                        stop = self._stretch(k, j, stamps, us, ys, out_x, out_P, out_z, out_v,
+                                             out_nu, out_S, out_upd, have, snaps, taken, si)
+                        si = len(taken)
+                        if stop < j:                       # unhealthy there: process resets
+                            one(stop)
+                            stop += 1
+                        k = stop
+                        continue
+                    for i in range(k, j):
+                        one(i)
+                    k = j
+                    continue
+                one(k)
+                k += 1
+        for i in range(k, N):
+            one(i)
+        idx = np.flatnonzero(have)
+        return Batch(idx, stamps[idx], out_x[idx], out_P[idx], out_z[idx], out_v[idx],
+                     out_nu[idx], out_S[idx], out_upd[idx], out_rej[idx], taken)
+
+    def _takes_plainly(self, stamp_ns: int) -> bool:
+        """Whether :meth:`process` takes a sample at this stamp without any special case."""
+        if stamp_ns <= 0:
             return False
-        scale = float(np.max(np.abs(r.P)))
-        return bool(np.max(np.abs(r.P - r.P.T)) <= 1e-9 * max(scale, 1e-300))
+        last = self.last_stamp_ns
+        if last is None:
+            return True
+        if stamp_ns <= last:
+            return False
+        steps = int(round((stamp_ns - last) / self.period_ns))
+        return not ((stamp_ns - last) > self.config.gap_factor * self.period_ns and steps > 1)
+
+    def _stretch(self, k: int, j: int, stamps: np.ndarray, us: np.ndarray, ys: np.ndarray,
+                 out_x: np.ndarray, out_P: np.ndarray, out_z: np.ndarray, out_v: np.ndarray,
+                 out_nu: np.ndarray, out_S: np.ndarray, out_upd: np.ndarray, have: np.ndarray,
+                 snaps: list[int], taken: list[Counters], si: int) -> int:
+        """Samples k … j−1, clean, in one ``run``; returns where to go on (j, or the first
+        unhealthy sample, which :meth:`process` then takes)."""
+        est = self.estimator
+        saved = (est.x.copy(), est.P.copy(), est.o_prev, est.v_prev, est.k)
+        res = est.run(us[k:j], ys[k:j])
+        bad = np.flatnonzero(~_healthy_rows(res.x, res.P, res.v))
+        if bad.size:                                       # back to before it; run up to it
+            stop = int(bad[0])
+            est.x, est.P, est.o_prev, est.v_prev, est.k = saved
+            if stop:
+                res = est.run(us[k:k + stop], ys[k:k + stop])
+            j = k + stop
+        L = j - k
+        if L:
+            sl = slice(k, j)
+            out_x[sl] = res.x[:L]
+            out_P[sl] = res.P[:L]
+            out_z[sl] = res.zone[:L]
+            out_v[sl] = res.v[:L]
+            out_nu[sl] = res.innovation[:L]
+            out_S[sl] = res.innovation_var[:L]
+            out_upd[sl] = res.updated[:L]
+            have[sl] = True
+            nu, S, upd = res.innovation[:L], res.innovation_var[:L], res.updated[:L]
+            with np.errstate(all='ignore'):
+                counted = upd & (S > 0)
+                terms = np.where(counted, nu * nu / np.where(counted, S, 1.0), 0.0)
+            # ν²/S summed one by one as process does (float addition in order)
+            nis = list(accumulate(terms[counted].tolist(), initial=self.nis_sum))
+            ncount = np.cumsum(counted)
+            base_samples, base_steps, base_count = self.samples, self.steps, self.nis_count
+            while si < len(snaps) and snaps[si] < j:
+                p = snaps[si] - k                          # within the stretch
+                c = int(ncount[p])
+                taken.append(Counters(self.config.filter, base_samples + p + 1, base_steps + p + 1,
+                                      self.gaps, self.lost, self.resets, dict(self.rejected),
+                                      nis[c], base_count + c))
+                si += 1
+            self.samples += L
+            self.steps += L
+            self.nis_sum = nis[-1]
+            self.nis_count += int(ncount[-1])
+            self.last_stamp_ns = int(stamps[j - 1])
+            self.last_u = float(us[j - 1])
+        return j
+
+    @staticmethod
+    def _healthy(r: StepResult) -> bool:
+        """Finite x̂, P and v̂, P symmetric to 1e-9 of its largest entry (:func:`fast.healthy`)."""
+        return fast.healthy(r)
+
+
+def _healthy_rows(x: np.ndarray, P: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`fast.healthy` per row: finite x̂, P, v̂ and P symmetric to 1e-9 of its largest entry."""
+    with np.errstate(invalid='ignore', over='ignore'):
+        ok = np.isfinite(v) & np.isfinite(x).all(axis=1) & np.isfinite(P).all(axis=(1, 2))
+        aP = np.abs(P)
+        scale = np.maximum(aP.max(axis=(1, 2), initial=0.0), 1e-300)
+        asym = np.abs(P - P.transpose(0, 2, 1)).max(axis=(1, 2), initial=0.0)
+    return ok & (asym <= 1e-9 * scale)

@@ -1,0 +1,25 @@
+# Example parameters of estimator_node (DESIGN §5), one block per node:
+#
+#   ros2 run sandwich_estimator estimator_node --ros-args \
+#       --params-file $(ros2 pkg prefix sandwich_estimator)/share/sandwich_estimator/config/estimator.params.yaml
+#
+# On a rig, put each axis in its own namespace and remap joint_states to the rig's topic:
+#
+#   ros2 run sandwich_estimator estimator_node --ros-args -r __ns:=/x_axis \
+#       -r joint_states:=/rig/joint_states --params-file estimator.params.yaml
+#
+# `/**` matches the node in any namespace. Doubles must be written as doubles (1.0, not 1):
+# ROS 2 parameters are typed. Read-only parameters are set here or with -p at start-up.
+/**:
+  ros__parameters:
+    model: xaxis            # built-in name (xaxis, paper_sim) or the path of a model YAML file (read-only)
+    joint: x_axis           # the joint picked by name from joint_states (read-only)
+    filter: mkf             # mkf | mkf_paper | kf (read-only); kf has no zone and publishes ~/zone 0
+    q: 0.0                  # filter process noise Q = q·I; 0: the model's noise.Q (read-only)
+    r: 0.0                  # filter measurement noise R, model units²; 0: the model's noise.R (read-only)
+    gap_factor: 1.5         # a stamp step above 1.5 sample times counts as lost samples
+    max_fill: 1000          # at most this many predict steps fill a gap, else re-initialise
+    qos: reliable           # reliable | sensor_data (best effort, for sensor-data publishers; read-only)
+    qos_depth: 100          # history depth of the reliable subscription and of the outputs (read-only)
+    diagnostics_period: 1.0 # s between /diagnostics messages
+    stale_timeout: 2.0      # s without samples before /diagnostics reports STALE

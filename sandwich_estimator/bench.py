@@ -1,0 +1,1212 @@
+"""``sandwich bench``: the estimators' speed against peers, measured in one run (issue 6).
+
+Sections (each a list of rows with median, spread and ratios):
+
+* ``step``     per-sample cost of each estimator's step-by-step path (what the node calls),
+  against FilterPy's ``KalmanFilter`` and a hand-written numpy Joseph step on the same
+  linear model, and the pipeline the node wraps around it;
+* ``sequence`` whole-sequence cost per sample (what bag processing calls), numba and the
+  pure-Python fallback, against the numpy reference and a C loop compiled here with ``cc``;
+* ``batch``    Monte Carlo: cost per filter-step for a batch of 1000 runs;
+* ``bag``      offline throughput of ``sandwich estimate`` on a one-hour bag it writes, against
+  rosbags' own read + deserialize of that bag;
+* ``live``     latency from the ``joint_states`` stamp to ``~/state`` received in another
+  process, against a bare rclpy echo, inside a loopback-only network namespace.
+
+Timings are interleaved (every candidate once per repeat, in turn), so load from other
+processes spreads over all of them; only ratios measured in the same run mean much.
+FilterPy, numba and a C compiler are optional: a missing one gives a row "not measured".
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import math
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .cli import command
+
+SECTIONS = ('step', 'sequence', 'batch', 'bag', 'live')
+
+#: a bare echo slower than this (median, ms) means the machine was too loaded to judge latency
+LIVE_SANE_ECHO_MS = 5.0
+
+#: FilterPy's predict+update on this kind of machine when idle (issue 6's table), µs: a yardstick
+#: for how much load from other processes slowed a run down
+FILTERPY_IDLE_US = 19.0
+
+
+@dataclass
+class Row:
+    """One measured (or not measured) figure."""
+
+    section: str
+    name: str
+    unit: str                      #: 'us/step', 'us/filter-step', 'samples/s', 'ms', ...
+    median: float | None = None
+    lo: float | None = None        #: 10th percentile of the repeats
+    hi: float | None = None        #: 90th percentile
+    repeats: int = 0
+    ratio: float | None = None     #: against ``ratio_to`` (how many times faster this row is)
+    ratio_to: str = ''
+    note: str = ''
+    samples: list[float] = field(default_factory=list)
+
+    def cells(self) -> list[str]:
+        if self.median is None:
+            return [self.name, '-', '-', self.unit, '-', self.note]
+        ratio = '' if self.ratio is None else f'{self.ratio:.2f}× {self.ratio_to}'
+        spread = ('' if self.lo is None or self.hi is None
+                  else f'{_fmt(self.lo)}–{_fmt(self.hi)}')
+        return [self.name, _fmt(self.median), spread, self.unit, ratio, self.note]
+
+
+@dataclass
+class Goal:
+    """An issue-6 goal checked against the rows of the same run."""
+
+    name: str
+    target: str
+    measured: str
+    met: bool | None               #: None: not measured
+
+    def cells(self) -> list[str]:
+        state = 'not measured' if self.met is None else ('met' if self.met else 'MISSED')
+        return [self.name, self.target, self.measured, state]
+
+
+def _fmt(v: float) -> str:
+    if v == 0 or not math.isfinite(v):
+        return f'{v:g}'
+    if abs(v) >= 1e5:
+        return f'{v:,.0f}'
+    if abs(v) >= 100:
+        return f'{v:.0f}'
+    if abs(v) >= 10:
+        return f'{v:.1f}'
+    if abs(v) >= 1:
+        return f'{v:.2f}'
+    return f'{v:.3g}'
+
+
+def _quantiles(values: Sequence[float]) -> tuple[float, float, float]:
+    vals = sorted(values)
+    if len(vals) == 1:
+        return vals[0], vals[0], vals[0]
+    q = statistics.quantiles(vals, n=10, method='inclusive')
+    return statistics.median(vals), q[0], q[-1]
+
+
+def _row(section: str, name: str, unit: str, samples: Sequence[float], note: str = '') -> Row:
+    med, lo, hi = _quantiles(samples)
+    return Row(section, name, unit, med, lo, hi, len(samples), note=note, samples=list(samples))
+
+
+def _missing(section: str, name: str, unit: str, reason: str) -> Row:
+    return Row(section, name, unit, note=f'not measured: {reason}')
+
+
+def interleaved(cands: dict[str, Callable[[], float]], repeats: int) -> dict[str, list[float]]:
+    """Run each candidate once per repeat, in turn; each returns its cost per unit."""
+    out: dict[str, list[float]] = {name: [] for name in cands}
+    for name, fn in cands.items():            # warm-up (compilation, caches)
+        fn()
+    for _ in range(repeats):
+        for name, fn in cands.items():
+            out[name].append(fn())
+    return out
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _sequence(model: Any, samples: int, seed: int = 1) -> Any:
+    """A simulated run with the model's excitation (repeated if longer than 3000 samples)."""
+    from .model import excitation_input
+    from .plant import simulate
+
+    base = min(samples, 3000)
+    sim = simulate(model, excitation_input(model.excitation, base), seed=seed)
+    reps = -(-samples // base)
+    return (np.tile(sim.u, reps)[:samples], np.tile(sim.y, reps)[:samples],
+            np.tile(sim.zone, reps)[:samples], np.tile(sim.v, reps)[:samples])
+
+
+def random_model(n1: int, n2: int, seed: int = 0) -> Any:
+    """A stable random sandwich model of the given orders (for the order sweep)."""
+    from .model import Backlash, SandwichModel
+
+    rng = np.random.default_rng(seed)
+
+    def stable(n: int) -> np.ndarray:
+        A = rng.normal(size=(n, n))
+        return A * 0.8 / max(1e-9, float(np.max(np.abs(np.linalg.eigvals(A)))))
+
+    n = n1 + n2
+    return SandwichModel(
+        name=f'random_{n1}x{n2}', sample_time=0.01, velocity_scale=1.0,
+        A11=stable(n1), B11=rng.normal(size=n1), C1=rng.normal(size=n1) / math.sqrt(n1),
+        backlash=Backlash(1.0, 0.9, 0.1, 0.12), A22=stable(n2), B22=rng.normal(size=n2),
+        C2=rng.normal(size=n2), Q=1e-4 * np.eye(n), R=1e-3, x0=np.zeros(n), P0=np.eye(n))
+
+
+# --------------------------------------------------------------------------- peers
+
+
+def _numpy_joseph(model: Any) -> Callable[[float, float], None]:
+    """A plain numpy linear KF (the conventional KF's model), Joseph form, as one would write it."""
+    A, B, C, Q, R = model.A_kf, model.B, model.C, model.Q, model.R
+    eye = np.eye(model.n)
+    st = {'x': model.x0.copy(), 'P': model.P0.copy()}
+
+    def step(u: float, y: float) -> None:
+        x, P = st['x'], st['P']
+        PCt = P @ C                                   # P Cᵀ
+        S = C @ PCt + R                               # S = C P Cᵀ + R
+        K = PCt / S                                   # K = P Cᵀ / S
+        x = x + K * (y - C @ x)                       # x⁺ = x + K (y − C x)
+        IKC = eye - np.outer(K, C)                    # I − K C
+        P = IKC @ P @ IKC.T + R * np.outer(K, K)      # Joseph form
+        st['x'] = A @ x + B * u                       # x⁻ = A x + B u
+        st['P'] = A @ P @ A.T + Q                     # P⁻ = A P Aᵀ + Q
+    return step
+
+
+def _filterpy(model: Any) -> tuple[Callable[[float, float], None], Any] | str:
+    """FilterPy's KalmanFilter on the conventional KF's model; or the reason it is missing."""
+    try:
+        from filterpy.kalman import KalmanFilter  # type: ignore[import-untyped]
+    except ImportError:
+        return 'filterpy not installed (pip install filterpy, or the bench extra)'
+    n = model.n
+    kf = KalmanFilter(dim_x=n, dim_z=1, dim_u=1)
+    kf.F = np.array(model.A_kf)
+    kf.B = np.array(model.B).reshape(n, 1)
+    kf.H = np.array(model.C).reshape(1, n)
+    kf.Q = np.array(model.Q)
+    kf.R = np.array([[model.R]])
+    kf.x = np.array(model.x0).reshape(n, 1)
+    kf.P = np.array(model.P0)
+
+    def step(u: float, y: float) -> None:
+        kf.update(y)                                   # the same order as ours: update, then
+        kf.predict(u=u)                                # predict with u_k
+    return step, kf
+
+
+C_LOOP = r'''
+#include <math.h>
+/* The whole-sequence loop of sandwich_estimator.fast._kernel_loop, in C. */
+void run(int mode, int n, int n1, const double *A, const double *B, const double *C,
+         const double *C1, const double *B22, const double *eta1, const double *eta3,
+         const double *Q, double R, double m1, double m2, double D1, double D2,
+         double *x, double *P, double *opv, int N, const double *U, const double *Y,
+         const long *TZ, const double *TV, double *ox, double *oP, long *oz, double *ov,
+         double *onu, double *oS, unsigned char *oupd)
+{
+    double h[64], K[64], g[64], xn[64], T[64 * 64], G[64 * 64];
+    double op = opv[0], vp = opv[1];
+    for (int k = 0; k < N; ++k) {
+        double u = U[k], y = Y[k];
+        int have = (y - y == 0.0), doit = have;
+        if (mode == 1 && have) {
+            double o = 0.0;
+            for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
+            double d = o - op;
+            if (o > vp / m1 + D1 && d >= 0.0) doit = 0;
+            else if (o < vp / m2 - D2 && d < 0.0) doit = 0;
+        }
+        for (int i = 0; i < n; ++i) {
+            double s = 0.0;
+            for (int j = n1; j < n; ++j) s += C[j] * P[i * n + j];
+            h[i] = s;
+        }
+        double s = 0.0;
+        for (int i = n1; i < n; ++i) s += C[i] * h[i];
+        double S = s + R, cx = 0.0, nu;
+        for (int j = n1; j < n; ++j) cx += C[j] * x[j];
+        if (doit) {
+            for (int i = 0; i < n; ++i) K[i] = h[i] / S;
+            nu = y - cx;
+            for (int i = 0; i < n; ++i) x[i] = x[i] + K[i] * nu;
+            for (int i = 0; i < n; ++i)
+                for (int j = 0; j < n; ++j) T[i * n + j] = P[i * n + j] - K[i] * h[j];
+            for (int i = 0; i < n; ++i) {
+                double t = 0.0;
+                for (int j = n1; j < n; ++j) t += C[j] * T[i * n + j];
+                g[i] = t;
+            }
+            for (int i = 0; i < n; ++i) {
+                double r = R * K[i];
+                for (int j = i; j < n; ++j) {
+                    double e = T[i * n + j] - g[i] * K[j] + r * K[j];
+                    P[i * n + j] = e; P[j * n + i] = e;
+                }
+            }
+        } else {
+            nu = have ? y - cx : NAN;
+        }
+        for (int i = 0; i < n; ++i) ox[k * n + i] = x[i];
+        for (int i = 0; i < n * n; ++i) oP[(long)k * n * n + i] = P[i];
+        onu[k] = nu; oS[k] = S; oupd[k] = (unsigned char)doit;
+        double o = 0.0, v, vpe = 0.0;
+        long z;
+        for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
+        if (mode == 2) { z = 0; v = o; }
+        else if (mode == 3) {
+            z = TZ[k]; vpe = TV[k];
+            v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe);
+        } else {
+            double d = o - op;
+            vpe = vp;
+            if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); }
+            else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); }
+            else { z = 2; v = vp; }
+        }
+        oz[k] = z; ov[k] = v;
+        const double *Az = A + z * n * n;
+        int lo2 = z == 2 ? n1 : 0;
+        for (int i = 0; i < n; ++i) {
+            int lo = i >= n1 ? lo2 : 0, hi = i < n1 ? n1 : n;
+            double t = 0.0, b;
+            for (int j = lo; j < hi; ++j) t += Az[i * n + j] * x[j];
+            if (i < n1) b = B[i] * u;
+            else if (z == 1) b = eta1[i - n1];
+            else if (z == 3) b = eta3[i - n1];
+            else if (z == 2) b = B22[i - n1] * vpe;
+            else b = 0.0;
+            xn[i] = t + b;
+            for (int l = 0; l < n; ++l) {
+                double q = 0.0;
+                for (int j = lo; j < hi; ++j) q += Az[i * n + j] * P[j * n + l];
+                G[i * n + l] = q;
+            }
+        }
+        for (int i = 0; i < n; ++i) x[i] = xn[i];
+        for (int j = 0; j < n; ++j) {
+            int lo = j >= n1 ? lo2 : 0, hi = j < n1 ? n1 : n;
+            for (int i = 0; i <= j; ++i) {
+                double q = 0.0;
+                for (int l = lo; l < hi; ++l) q += Az[j * n + l] * G[i * n + l];
+                double e = q + Q[i * n + j];
+                P[i * n + j] = e; P[j * n + i] = e;
+            }
+        }
+        op = o; vp = v;
+    }
+    opv[0] = op; opv[1] = vp;
+}
+'''
+
+
+def _c_loop(tmp: Path) -> Callable[..., Any] | str:
+    """The C loop compiled with ``cc -O3 -march=native``; or the reason it is missing."""
+    cc = shutil.which('cc') or shutil.which('gcc') or shutil.which('clang')
+    if cc is None:
+        return 'no C compiler (cc) on PATH'
+    src = tmp / 'loop.c'
+    lib = tmp / 'loop.so'
+    src.write_text(C_LOOP)
+    try:
+        subprocess.run([cc, '-O3', '-march=native', '-shared', '-fPIC', '-o', str(lib), str(src)],
+                       check=True, capture_output=True, timeout=120)
+        so = ctypes.CDLL(str(lib))
+    except (subprocess.SubprocessError, OSError) as err:
+        return f'cc failed: {err}'
+    fn = so.run
+    fn.restype = None
+    return fn
+
+
+def _c_runner(fn: Any, spec: Any, mode: str, x0: np.ndarray, P0: np.ndarray, o0: float,
+              u: np.ndarray, y: np.ndarray) -> Callable[[], Any]:
+    from .fast import MODE_CODES
+
+    D = ctypes.c_double
+    n = spec.n
+    N = len(u)
+    ptr = np.ctypeslib.as_ctypes
+    A = np.ascontiguousarray(spec.A)
+    consts = [np.ascontiguousarray(a, dtype=float) for a in
+              (spec.B, spec.C, spec.C1, spec.B22, spec.eta1, spec.eta3, spec.Q)]
+    tz = np.zeros(N, dtype=np.int64)
+    tv = np.zeros(N)
+    out = {'x': np.empty((N, n)), 'P': np.empty((N, n, n)), 'z': np.empty(N, dtype=np.int64),
+           'v': np.empty(N), 'nu': np.empty(N), 'S': np.empty(N),
+           'upd': np.empty(N, dtype=np.uint8)}
+
+    def call() -> dict[str, np.ndarray]:
+        x = x0.copy()
+        P = P0.copy()
+        opv = np.array([o0, 0.0])
+        fn(ctypes.c_int(MODE_CODES[mode]), ctypes.c_int(n), ctypes.c_int(spec.n1), ptr(A),
+           *[ptr(c) for c in consts[:6]], ptr(consts[6]), D(spec.R), D(spec.m1), D(spec.m2),
+           D(spec.D1), D(spec.D2), ptr(x), ptr(P), ptr(opv), ctypes.c_int(N), ptr(u), ptr(y),
+           tz.ctypes.data_as(ctypes.POINTER(ctypes.c_long)), ptr(tv), ptr(out['x']),
+           ptr(out['P']), out['z'].ctypes.data_as(ctypes.POINTER(ctypes.c_long)),
+           ptr(out['v']), ptr(out['nu']), ptr(out['S']), ptr(out['upd']))
+        return out
+    return call
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def bench_step(model: Any, repeats: int, *, quick: bool) -> tuple[list[Row], dict[str, Any]]:
+    """Per-sample cost of the step-by-step paths, with FilterPy and numpy peers."""
+    from .filters import SwitchedKalmanFilter, Truth
+    from .pipeline import EstimationPipeline, PipelineConfig
+
+    N = 500 if quick else 2000
+    u, y, zone, v = _sequence(model, N)
+    ul, yl = u.tolist(), y.tolist()
+    truths = [Truth(int(z), float(vp)) for z, vp in zip(zone, np.concatenate([[0.0], v[:-1]]))]
+    period = round(model.sample_time * 1e9)
+    vel = (y / model.velocity_scale).tolist()
+    cands: dict[str, Callable[[], float]] = {}
+    names: dict[str, str] = {}
+
+    def timed_steps(make: Callable[[], Callable[[int], Any]], count: int) -> Callable[[], float]:
+        def run() -> float:
+            f = make()
+            t0 = time.perf_counter()
+            for k in range(count):
+                f(k)
+            return (time.perf_counter() - t0) / count * 1e6
+        return run
+
+    for mode in SwitchedKalmanFilter.MODES:
+        for ref in (False, True):
+            label = f'{mode} estimator.step ({"numpy reference" if ref else "fast"})'
+
+            def make(mode: str = mode, ref: bool = ref) -> Callable[[int], Any]:
+                est = SwitchedKalmanFilter(model, mode, reference=ref)
+                st = est.step
+                if mode == 'oracle':
+                    return lambda k: st(ul[k], yl[k], truths[k])
+                return lambda k: st(ul[k], yl[k])
+            cands[label] = timed_steps(make, N // 8 if ref else N)
+            names[(mode, ref)] = label  # type: ignore[index]
+
+    def make_pipe() -> Callable[[int], Any]:
+        pipe = EstimationPipeline(model, PipelineConfig(filter='mkf'))
+        proc = pipe.process
+        return lambda k: proc((k + 1) * period, ul[k], vel[k])
+    cands['mkf pipeline.process (node path)'] = timed_steps(make_pipe, N // 2)
+
+    def make_pipe_fast() -> Callable[[int], Any]:
+        from . import fast
+        pipe = EstimationPipeline(model, PipelineConfig(filter='mkf'))
+        if getattr(pipe._healthy, '__func__', None) is EstimationPipeline._healthy:
+            pipe._healthy = fast.healthy  # type: ignore[assignment,method-assign]
+        proc = pipe.process
+        return lambda k: proc((k + 1) * period, ul[k], vel[k])
+    cands['mkf pipeline.process, health check by fast.healthy'] = timed_steps(make_pipe_fast,
+                                                                              N // 2)
+
+    def make_np() -> Callable[[int], Any]:
+        st = _numpy_joseph(model)
+        return lambda k: st(ul[k], yl[k])
+    cands['numpy Joseph KF step (peer, in bench)'] = timed_steps(make_np, N // 4)
+
+    fp = _filterpy(model)
+    extra: dict[str, Any] = {}
+    if isinstance(fp, str):
+        fp_row = _missing('step', 'FilterPy KalmanFilter update+predict (peer)', 'us/step', fp)
+    else:
+        fp_row = None
+
+        def make_fp() -> Callable[[int], Any]:
+            res = _filterpy(model)
+            assert not isinstance(res, str)
+            st = res[0]
+            return lambda k: st(ul[k], yl[k])
+        cands['FilterPy KalmanFilter update+predict (peer)'] = timed_steps(make_fp, N // 8)
+        # the peer computes the same linear filter as our kf: check, to show it is a fair peer
+        res = _filterpy(model)
+        assert not isinstance(res, str)
+        st, kf = res
+        est = SwitchedKalmanFilter(model, 'kf')
+        diff = 0.0
+        for k in range(200):
+            st(ul[k], yl[k])
+            est.step(ul[k], yl[k])
+            diff = max(diff, float(np.max(np.abs(kf.x.ravel() - est.x))))
+        extra['filterpy_vs_kf_max_abs_diff'] = diff
+
+    samples = interleaved(cands, repeats)
+    rows = [_row('step', name, 'us/step', s) for name, s in samples.items()]
+    if fp_row is not None:
+        rows.append(fp_row)
+    by = {r.name: r for r in rows}
+    fast_mkf = by['mkf estimator.step (fast)']
+    for r in rows:
+        if r.median is None or r is fast_mkf:
+            continue
+        if r.name.endswith('(fast)'):
+            continue
+        r.ratio = r.median / fast_mkf.median  # type: ignore[operator]
+        r.ratio_to = 'slower than mkf fast step'
+    for mode in SwitchedKalmanFilter.MODES:
+        fr = by[f'{mode} estimator.step (fast)']
+        rr = by[f'{mode} estimator.step (numpy reference)']
+        rr.ratio = rr.median / fr.median  # type: ignore[operator]
+        rr.ratio_to = f'slower than {mode} fast'
+    return rows, extra
+
+
+def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
+    """Whole-sequence cost per sample: numba, the Python fallback, the reference, C."""
+    from . import fast
+    from .filters import SwitchedKalmanFilter
+
+    N = 20000 if quick else 100000
+    n_fallback = 2000 if quick else 10000
+    n_ref = 500 if quick else 2000
+    u, y, zone, v = _sequence(model, N)
+    extra: dict[str, Any] = {}
+    rows: list[Row] = []
+    cands: dict[str, Callable[[], float]] = {}
+    numba_ok = fast.have_numba()
+
+    def per_step(fn: Callable[[], Any], count: int) -> Callable[[], float]:
+        def run() -> float:
+            t0 = time.perf_counter()
+            fn()
+            return (time.perf_counter() - t0) / count * 1e6
+        return run
+
+    def runner(mode: str, backend: str, count: int, m: Any = model,
+               seq: Any = None) -> Callable[[], Any]:
+        uu, yy, zz, vv = seq if seq is not None else (u, y, zone, v)
+        uu, yy, zz, vv = uu[:count], yy[:count], zz[:count], vv[:count]
+        est = SwitchedKalmanFilter(m, mode, reference=(backend == 'reference'))
+        vprev = np.concatenate([[0.0], vv[:-1]])
+
+        def call() -> Any:
+            if backend == 'reference':
+                est.reset()
+                return est.run(uu, yy, truth=(zz, vv))
+            return fast.run_sequence(est._spec, mode, est.x0, est.P0, fast.c1_dot(est._spec, est.x0),
+                                     0.0, uu, yy, zones=zz, v_true_prev=vprev, backend=backend,
+                                     scalar=est._scalar)
+        return call
+
+    for mode in SwitchedKalmanFilter.MODES:
+        if numba_ok:
+            cands[f'{mode} run, numba loop'] = per_step(runner(mode, 'numba', N), N)
+            cands[f'{mode} run, numba generic loop'] = per_step(runner(mode, 'numba-generic', N), N)
+        else:
+            for what in ('numba loop', 'numba generic loop'):
+                rows.append(_missing('sequence', f'{mode} run, {what}', 'us/step',
+                                     'numba not installed (pip install numba, the fast extra)'))
+        cands[f'{mode} run, pure-Python fallback'] = per_step(runner(mode, 'scalar', n_fallback),
+                                                              n_fallback)
+        cands[f'{mode} run, numpy reference'] = per_step(runner(mode, 'reference', n_ref), n_ref)
+    c_fn = _c_loop(tmp)
+    if isinstance(c_fn, str):
+        rows.append(_missing('sequence', 'mkf run, C loop -O3 (peer)', 'us/step', c_fn))
+    else:
+        est = SwitchedKalmanFilter(model, 'mkf')
+        P0 = np.triu(est.P0) + np.triu(est.P0, 1).T
+        call = _c_runner(c_fn, est._spec, 'mkf', est.x0, P0, fast.c1_dot(est._spec, est.x0),
+                         np.ascontiguousarray(u), np.ascontiguousarray(y))
+        cands['mkf run, C loop -O3 (peer)'] = per_step(call, N)
+        ref = SwitchedKalmanFilter(model, 'mkf', reference=True).run(u[:n_ref], y[:n_ref])
+        got = call()
+        extra['c_vs_reference_max_abs_x_diff'] = float(np.max(np.abs(got['x'][:n_ref] - ref.x)))
+    # any subsystem orders: the numba loop on random models
+    orders = [(1, 1), (3, 3), (4, 4), (6, 6)] if not quick else [(1, 1), (4, 4)]
+    if numba_ok:
+        for n1, n2 in orders:
+            m = random_model(n1, n2)
+            N_o = max(2000, int(N * 16 / (n1 + n2) ** 2))   # about the same time per call
+            seq = _sequence(m, N_o)
+            if n1 + n2 <= fast.MAX_UNROLLED_ORDER:
+                cands[f'mkf run, numba loop, orders {n1}+{n2}'] = per_step(
+                    runner('mkf', 'numba', N_o, m, seq), N_o)
+            cands[f'mkf run, numba generic loop, orders {n1}+{n2}'] = per_step(
+                runner('mkf', 'numba-generic', N_o, m, seq), N_o)
+    samples = interleaved(cands, repeats)
+    rows += [_row('sequence', name, 'us/step', s) for name, s in samples.items()]
+    by = {r.name: r for r in rows}
+    for mode in SwitchedKalmanFilter.MODES:
+        base = by.get(f'{mode} run, numba loop')
+        if base is None or base.median is None:
+            base = by[f'{mode} run, pure-Python fallback']
+        for name in (f'{mode} run, numba generic loop', f'{mode} run, pure-Python fallback',
+                     f'{mode} run, numpy reference'):
+            r = by[name]
+            if r is not base and r.median is not None:
+                r.ratio = r.median / base.median  # type: ignore[operator]
+                r.ratio_to = f'slower than {base.name.split(", ", 1)[1]}'
+    c_row = by.get('mkf run, C loop -O3 (peer)')
+    nb = by.get('mkf run, numba loop')
+    if c_row is not None and c_row.median is not None and nb is not None and nb.median is not None:
+        c_row.ratio = c_row.median / nb.median
+        c_row.ratio_to = 'slower than the numba loop'
+    for n1, n2 in orders:
+        un = by.get(f'mkf run, numba loop, orders {n1}+{n2}')
+        ge = by.get(f'mkf run, numba generic loop, orders {n1}+{n2}')
+        if un is not None and ge is not None and un.median and ge.median:
+            ge.ratio = ge.median / un.median
+            ge.ratio_to = 'slower than the loop for these orders'
+    extra['unrolled_up_to_states'] = fast.MAX_UNROLLED_ORDER
+    return rows, extra
+
+
+def bench_batch(model: Any, repeats: int, *, quick: bool) -> tuple[list[Row], dict[str, Any]]:
+    """Monte Carlo: cost per filter-step of 1000 runs at once."""
+    from . import fast
+    from .model import excitation_input
+    from .plant import simulate
+
+    runs, N = 1000, (100 if quick else 300)
+    u = excitation_input(model.excitation, N)
+    sim = simulate(model, u, seed=2)
+    rng = np.random.default_rng(0)
+    U = np.tile(u, (runs, 1))
+    Y = sim.y[None, :] + rng.normal(scale=math.sqrt(model.R), size=(runs, N))
+    cands: dict[str, Callable[[], float]] = {}
+    rows: list[Row] = []
+    backends = ['numba', 'numba-generic', 'numpy'] if fast.have_numba() else ['numpy']
+    if 'numba' not in backends:
+        for be in ('numba', 'numba-generic'):
+            rows.append(_missing('batch', f'mkf run_batch 1000 runs, {be}', 'us/filter-step',
+                                 'numba not installed'))
+    for be in backends:
+        def call(be: str = be) -> float:
+            t0 = time.perf_counter()
+            fast.run_batch(model, 'mkf', U, Y, backend=be)
+            return (time.perf_counter() - t0) / (runs * N) * 1e6
+        cands[f'mkf run_batch 1000 runs, {be}'] = call
+    samples = interleaved(cands, max(3, repeats // 2))
+    rows += [_row('batch', name, 'us/filter-step', s) for name, s in samples.items()]
+    return rows, {'runs': runs, 'samples_per_run': N}
+
+
+# --------------------------------------------------------------------------- bag and live
+
+
+def _module_ready(*names: str) -> str | None:
+    """None if every module imports, else the reason."""
+    import importlib
+
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            return f'{name} not available ({err})'
+    return None
+
+
+def _module_found(*names: str) -> str | None:
+    """None if every module can be found (without importing it), else the reason."""
+    import importlib.util
+
+    for name in names:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            return f'{name} not installed (the ros extra)' if name != names[-1] else (
+                f'{name} not available')
+    return None
+
+
+_RSS_WRAPPER = (
+    'import resource, sys\n'
+    'from sandwich_estimator.cli import main\n'
+    'code = main(sys.argv[1:])\n'
+    'sys.stderr.write(f"\\nMAXRSS_KB {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}\\n")\n'
+    'sys.exit(code)\n')
+
+BAG_ROW = 'sandwich estimate of a 50 Hz bag, 4 topics written'
+
+
+def _estimate_cmd(src: Path, out: Path) -> tuple[float, int | None, str]:
+    """Run ``sandwich estimate`` as its own process: (seconds, max RSS in kB, stderr tail)."""
+    cmd = [sys.executable, '-c', _RSS_WRAPPER, 'estimate', str(src), '--out', str(out),
+           '--force', '--quiet']
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900, check=False)
+    dt = time.perf_counter() - t0
+    rss = None
+    for line in proc.stderr.splitlines():
+        if line.startswith('MAXRSS_KB '):
+            rss = int(line.split()[1])
+    if proc.returncode != 0:
+        msg = f'sandwich estimate failed ({proc.returncode}): {proc.stderr.strip()[-400:]}'
+        raise RuntimeError(msg)
+    return dt, rss, proc.stderr
+
+
+def bench_bag(repeats: int, *, quick: bool, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
+    """Offline throughput of ``sandwich estimate`` on a one-hour bag at 50 Hz it writes first."""
+    names = (BAG_ROW, 'rosbags read + deserialize joint_states (peer)',
+             'rosbags raw read joint_states (peer)')
+    reason = _module_ready('sandwich_estimator.bags', 'sandwich_estimator.cli_bags',
+                           'rosbags.highlevel')
+    if reason is None:
+        from .cli import COMMANDS, _load_commands
+        _load_commands()
+        if 'estimate' not in COMMANDS:
+            reason = 'the `sandwich estimate` command is not registered'
+    if reason is not None:
+        return [_missing('bag', n, 'samples/s', reason) for n in names], {}
+    from rosbags.highlevel import AnyReader
+
+    from . import bags
+
+    sc = bags.SCENARIOS['xaxis_square_sine']
+    period = sc.build_model().sample_time
+    samples = round((600 if quick else 3600) / period)
+    short = round(300 / period) // (3 if quick else 1)
+    src = tmp / 'hour'
+    t0 = time.perf_counter()
+    bags.write_experiment(src, sc, samples=samples)
+    extra: dict[str, Any] = {'bag_samples': samples, 'bag_seconds': samples * period,
+                             'bag_write_s': round(time.perf_counter() - t0, 1)}
+
+    def read(deserialize: bool) -> float:
+        t0 = time.perf_counter()
+        count = 0
+        with AnyReader([src]) as reader:
+            conns = [c for c in reader.connections if c.topic == '/joint_states']
+            for conn, _t, raw in reader.messages(connections=conns):
+                if deserialize:
+                    reader.deserialize(raw, conn.msgtype)
+                count += 1
+        return count / (time.perf_counter() - t0)
+
+    est_rates: list[float] = []
+    rss: list[int | None] = []
+    peers: dict[str, list[float]] = {names[1]: [], names[2]: []}
+    budget = time.monotonic() + (20 if quick else 45)    # ≥ 1 run; more while time allows
+    for _ in range(repeats):
+        dt, kb, _ = _estimate_cmd(src, tmp / 'estimate')
+        est_rates.append(samples / dt)
+        rss.append(kb)
+        peers[names[1]].append(read(True))
+        peers[names[2]].append(read(False))
+        if time.monotonic() > budget:
+            break
+    shutil.rmtree(tmp / 'estimate', ignore_errors=True)
+    # memory that does not grow with the bag's length: the same on a bag 6 times shorter
+    short_src = tmp / 'short'
+    bags.write_experiment(short_src, sc, samples=short)
+    _, kb_short, _ = _estimate_cmd(short_src, tmp / 'estimate_short')
+    rows = [_row('bag', BAG_ROW, 'samples/s', est_rates,
+                 note=f'{samples * period / 3600:g} h = {samples} samples, end to end '
+                      '(process start included)')]
+    rows += [_row('bag', n, 'messages/s', v) for n, v in peers.items()]
+    for r in rows[1:]:
+        r.ratio = r.median / rows[0].median  # type: ignore[operator]
+        r.ratio_to = "sandwich estimate's rate"
+    extra['estimate_max_rss_MB'] = None if rss[0] is None else round(rss[0] / 1024, 1)
+    extra['estimate_max_rss_MB_short_bag'] = None if kb_short is None else round(kb_short / 1024, 1)
+    extra['short_bag_samples'] = short
+    rows.append(Row('bag', f'sandwich estimate peak memory, {samples} vs {short} samples', 'MB',
+                    None if rss[0] is None else rss[0] / 1024, note=(
+                        '' if kb_short is None else f'{kb_short / 1024:.0f} MB on the short bag')))
+    if rows[-1].median is not None:
+        rows[-1].lo = rows[-1].hi = rows[-1].median
+        rows[-1].repeats = 1
+    return rows, extra
+
+
+# --------------------------------------------------------------------------- live
+
+
+LIVE_ROWS = ('bare rclpy echo latency, median, {rate}', 'estimator node latency, median, {rate}',
+             'estimator node added latency, median, {rate}', 'bare rclpy echo latency, p99, {rate}',
+             'estimator node latency, p99, {rate}')
+
+ECHO_NODE = """
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+rclpy.init()
+node = Node('bench_echo')
+qos = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+pub = node.create_publisher(JointState, '/bench/echo_out', qos)
+node.create_subscription(JointState, '/bench/echo_in', pub.publish, qos)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+finally:
+    node.destroy_node()
+    rclpy.try_shutdown()
+"""
+
+
+def _netns_command(cmd: list[str]) -> tuple[list[str], dict[str, str]] | str:
+    """``cmd`` inside a private loopback-only network namespace (DESIGN §6), or why not.
+
+    Inside one already (SANDWICH_NETNS=1, as scripts/ros_sandbox.sh sets) it runs as it is.
+    """
+    import random
+
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_STATIC_PEERS'] = ''
+    env.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
+    if os.environ.get('SANDWICH_NETNS') == '1':
+        return cmd, env
+    unshare = shutil.which('unshare')
+    ip = shutil.which('ip') or next((p for p in ('/usr/sbin/ip', '/sbin/ip', '/usr/bin/ip')
+                                     if os.access(p, os.X_OK)), None)
+    if unshare is None or ip is None:
+        return ('needs a private network namespace (no unshare or ip here): run it inside '
+                'scripts/ros_sandbox.sh, or set SANDWICH_NETNS=1 inside such a namespace')
+    modes = (['-n', '-rn'] if os.geteuid() == 0 else ['-rn'])
+    for mode in modes:
+        try:
+            ok = subprocess.run([unshare, mode, 'sh', '-c', f'{ip} link set lo up'],
+                                capture_output=True, timeout=10, check=False).returncode == 0
+        except (OSError, subprocess.SubprocessError):
+            ok = False
+        if ok:
+            env['SANDWICH_NETNS'] = '1'
+            return [unshare, mode, 'sh', '-c', f'{ip} link set lo up && exec "$@"', 'sh', *cmd], env
+    return ('cannot create a private network namespace (unshare -n and -rn failed): run it '
+            'inside scripts/ros_sandbox.sh, or set SANDWICH_NETNS=1 inside such a namespace')
+
+
+def bench_live(*, quick: bool) -> tuple[list[Row], dict[str, Any]]:
+    """Latency joint_states stamp → ``~/state`` received elsewhere, vs a bare echo; max rate."""
+    names = [n.format(rate=r) for r in ('50 Hz', '1 kHz') for n in LIVE_ROWS]
+    names.append('estimator node, highest rate without loss')
+    reason = _module_found('rclpy', 'sensor_msgs', 'sandwich_estimator.ros.estimator_node')
+    wrapped: Any = None
+    if reason is None:
+        wrapped = _netns_command([sys.executable, '-m', 'sandwich_estimator.bench', '--live-child',
+                                  json.dumps({'quick': quick})])
+        if isinstance(wrapped, str):
+            reason = wrapped
+    if reason is not None:
+        return [_missing('live', n, 'ms' if 'rate' not in n else 'samples/s', reason)
+                for n in names], {}
+    cmd, env = wrapped
+    # its own process group, so that a timeout ends the nodes it started as well
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=120 if quick else 240)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, 9)
+        proc.communicate()
+        return [_missing('live', n, 'ms', 'the live measurement timed out') for n in names], {}
+    try:
+        data = json.loads(stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        tail = (stderr.strip() or stdout.strip())[-300:].replace('\n', ' | ')
+        return [_missing('live', n, 'ms', f'the live child failed ({proc.returncode}): {tail}')
+                for n in names], {}
+    if 'error' in data:
+        return [_missing('live', n, 'ms', data['error']) for n in names], {}
+    rows: list[Row] = []
+    extra: dict[str, Any] = {'namespace': 'SANDWICH_NETNS' if os.environ.get('SANDWICH_NETNS') == '1'
+                             else ' '.join(cmd[:2])}
+    for rate_name, res in data['rates'].items():
+        echo = np.array(res['echo_ms'])
+        est = np.array(res['estimator_ms'])
+        for label, kind, lat in (('bare rclpy echo', 'echo', echo),
+                                 ('estimator node', 'estimator', est)):
+            if len(lat) == 0:
+                rows.append(_missing('live', f'{label} latency, median, {rate_name}', 'ms',
+                                     'nothing received'))
+                continue
+            r = Row('live', f'{label} latency, median, {rate_name}', 'ms', float(np.median(lat)),
+                    float(np.quantile(lat, 0.1)), float(np.quantile(lat, 0.9)), len(lat),
+                    note=f'p99 {np.quantile(lat, 0.99):.3f} ms, {res[kind + "_lost"]} lost'
+                    f' of {res["sent"]}')
+            rows.append(r)
+            rows.append(Row('live', f'{label} latency, p99, {rate_name}', 'ms',
+                            float(np.quantile(lat, 0.99)), repeats=len(lat)))
+        if len(echo) and len(est):
+            added = float(np.median(est) - np.median(echo))
+            rows.append(Row('live', f'estimator node added latency, median, {rate_name}', 'ms',
+                            added, repeats=len(est), note='median(estimator) − median(echo)'))
+    best = data.get('max_rate')
+    rows.append(Row('live', 'estimator node, highest rate without loss', 'samples/s',
+                    None if best is None else float(best),
+                    note='; '.join(f'{r["rate"]:.0f}/s sent {r["sent_rate"]:.0f}/s: {r["lost"]} lost'
+                                   for r in data.get('ramp', []))))
+    if best is None:
+        rows[-1].note = 'not measured: every rate tried lost samples; ' + rows[-1].note
+    extra['ros_domain_id'] = env.get('ROS_DOMAIN_ID')
+    return rows, extra
+
+
+def _live_child(opts: dict[str, Any]) -> dict[str, Any]:
+    """Inside the namespace: an estimator process, an echo process and this driver."""
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState  # type: ignore[import-untyped]
+
+    from .model import load_model
+    from .ros import conversions as conv
+
+    if os.environ.get('SANDWICH_NETNS') != '1' or os.environ.get(
+            'ROS_AUTOMATIC_DISCOVERY_RANGE') != 'LOCALHOST':
+        return {'error': 'refusing to start DDS outside a loopback-only namespace'}
+    quick = bool(opts.get('quick'))
+    model = load_model('xaxis')
+    u, y, _z, _v = _sequence(model, 20000)
+    vel = (y / model.velocity_scale).tolist()
+    ul = u.tolist()
+    logs = tempfile.mkdtemp(prefix='sandwich-bench-live-')
+    procs = []
+    for name, cmd in (('estimator', [sys.executable, '-m', 'sandwich_estimator.ros.estimator_node']),
+                      ('echo', [sys.executable, '-c', ECHO_NODE])):
+        err = open(Path(logs) / f'{name}.log', 'w')     # noqa: SIM115 (closed with the process)
+        procs.append((name, subprocess.Popen(cmd, stdout=err, stderr=subprocess.STDOUT), err))
+    rclpy.init()
+    node = Node('bench_driver')
+    qos = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                     reliability=ReliabilityPolicy.RELIABLE)
+    pub_js = node.create_publisher(JointState, '/joint_states', qos)
+    pub_echo = node.create_publisher(JointState, '/bench/echo_in', qos)
+    got: dict[str, list[tuple[int, int]]] = {'estimator': [], 'echo': []}
+
+    def on(kind: str) -> Callable[[Any], None]:
+        box = got[kind]
+
+        def cb(msg: Any) -> None:
+            box.append((conv.stamp_to_ns(msg.header.stamp), time.time_ns()))
+        return cb
+    subs = [node.create_subscription(JointState, '/estimator/state', on('estimator'), qos),
+            node.create_subscription(JointState, '/bench/echo_out', on('echo'), qos)]
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spinner = threading.Thread(target=ex.spin, daemon=True)
+    spinner.start()
+    k_sample = [0]
+
+    def send(pub: Any, rate: float, count: int) -> tuple[set[int], float]:
+        stamps: set[int] = set()
+        period = 1.0 / rate
+        t_next = time.perf_counter()
+        t_first = t_next
+        for _ in range(count):
+            t_next += period
+            delay = t_next - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            k = k_sample[0] % len(ul)
+            k_sample[0] += 1
+            stamp = time.time_ns()
+            pub.publish(conv.joint_sample_msg(stamp, 'x_axis', ul[k], vel[k]))
+            stamps.add(stamp)
+        return stamps, count / max(time.perf_counter() - t_first, 1e-9)
+
+    def collect(kind: str, stamps: set[int], wait: float) -> list[float]:
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline:
+            if sum(1 for s, _ in got[kind] if s in stamps) >= len(stamps):
+                break
+            time.sleep(0.05)
+        return [(t - s) / 1e6 for s, t in list(got[kind]) if s in stamps]
+
+    try:
+        deadline = time.monotonic() + 60
+        while not (pub_js.get_subscription_count() >= 1 and pub_echo.get_subscription_count() >= 1
+                   and subs[0].get_publisher_count() >= 1 and subs[1].get_publisher_count() >= 1):
+            for name, p, _ in procs:
+                if p.poll() is not None:
+                    text = (Path(logs) / f'{name}.log').read_text()[-300:]
+                    return {'error': f'{name} process ended ({p.returncode}): {text}'}
+            if time.monotonic() > deadline:
+                return {'error': 'the estimator and echo processes did not match in 60 s'}
+            time.sleep(0.1)
+        out: dict[str, Any] = {'rates': {}}
+        plan = (('50 Hz', 50.0, 100 if quick else 300), ('1 kHz', 1000.0, 1000 if quick else 3000))
+        for rate_name, rate, count in plan:
+            res: dict[str, Any] = {'echo_ms': [], 'estimator_ms': [], 'sent': 0,
+                                   'echo_lost': 0, 'estimator_lost': 0}
+            for rnd in range(2):               # alternate, twice: load spreads over both
+                for kind, pub in (('echo', pub_echo), ('estimator', pub_js)):
+                    send(pub, rate, 20)        # warm-up (the estimator fills a stamp gap here)
+                    time.sleep(0.2)
+                    stamps, _ = send(pub, rate, count // 2)
+                    lat = collect(kind, stamps, 3.0)
+                    res[f'{kind}_ms'] += lat
+                    res[f'{kind}_lost'] += len(stamps) - len(lat)
+                    if kind == 'echo':
+                        res['sent'] += len(stamps)
+                del rnd
+            out['rates'][rate_name] = res
+        ramp = []
+        best = None
+        for rate in (250.0, 500.0, 1000.0, 2000.0, 4000.0, 8000.0, 16000.0):
+            send(pub_js, min(rate, 1000.0), 20)
+            time.sleep(0.3)
+            stamps, sent_rate = send(pub_js, rate, int(rate * (0.5 if quick else 1.0)))
+            lat = collect('estimator', stamps, 5.0)
+            lost = len(stamps) - len(lat)
+            ramp.append({'rate': rate, 'sent_rate': sent_rate, 'lost': lost})
+            if lost == 0:
+                best = sent_rate
+            else:
+                break
+            if sent_rate < 0.8 * rate:        # this driver cannot send faster
+                break
+        out['ramp'] = ramp
+        out['max_rate'] = best
+        return out
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for _name, p, err in procs:
+            p.send_signal(2)
+        for _name, p, err in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            err.close()
+        shutil.rmtree(logs, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- goals and output
+
+
+def goals(rows: list[Row]) -> list[Goal]:
+    by = {r.name: r for r in rows}
+
+    def med(name: str) -> float | None:
+        r = by.get(name)
+        return None if r is None else r.median
+
+    out: list[Goal] = []
+    step = med('mkf estimator.step (fast)')
+    fp = med('FilterPy KalmanFilter update+predict (peer)')
+    idle = ''
+    if step is not None and fp is not None:   # issue 6 measured FilterPy at 19 µs on an idle machine
+        idle = f' (≈ {step * FILTERPY_IDLE_US / fp:.2f} at FilterPy = {FILTERPY_IDLE_US:g} µs)'
+    out.append(Goal('step-by-step MKF', '≤ 5 µs/step',
+                    '-' if step is None else f'{step:.2f} µs/step{idle}',
+                    None if step is None else step <= 5))
+    out.append(Goal('step-by-step MKF vs FilterPy KF', '≥ 4× faster',
+                    '-' if step is None or fp is None else f'{fp / step:.2f}×',
+                    None if step is None or fp is None else fp / step >= 4))
+    pipe = med('mkf pipeline.process (node path)')
+    out.append(Goal('pipeline.process (mkf)', '≤ 5 µs/step (wish)',
+                    '-' if pipe is None else f'{pipe:.2f} µs/step', None if pipe is None else pipe <= 5))
+    base = med('mkf run, numba loop')
+    out.append(Goal('whole-sequence MKF (numba)', '≤ 0.5 µs/step',
+                    '-' if base is None else f'{base:.3f} µs/step',
+                    None if base is None else base <= 0.5))
+    best: dict[str, float] = {}                 # per order: the loop for it, else the generic one
+    for row in rows:
+        if row.section == 'sequence' and ', orders ' in row.name and row.median is not None:
+            order = row.name.rsplit(' ', 1)[1]
+            if 'generic' not in row.name or order not in best:
+                best[order] = row.median
+    if best:
+        out.append(Goal('whole-sequence MKF, other orders', '≤ 0.5 µs/step',
+                        ', '.join(f'{o}: {v:.3f}' for o, v in best.items()),
+                        all(v <= 0.5 for v in best.values())))
+    c = med('mkf run, C loop -O3 (peer)')
+    gen = med('mkf run, numba generic loop')
+    if c is not None and base is not None:
+        out.append(Goal('whole-sequence MKF vs the C loop', 'within 10×',
+                        f'{base / c:.2f}× the C time (generic loop: '
+                        f'{"-" if gen is None else f"{gen / c:.2f}×"})', base / c <= 10))
+    for be in ('numba', 'numba-generic', 'numpy'):
+        b = med(f'mkf run_batch 1000 runs, {be}')
+        out.append(Goal(f'Monte Carlo batch of 1000, {be}', '≤ 0.3 µs/filter-step',
+                        '-' if b is None else f'{b:.3f} µs', None if b is None else b <= 0.3))
+    bag = by.get(BAG_ROW)
+    out.append(Goal('offline bag processing', '≥ 150 k samples/s',
+                    '-' if bag is None or bag.median is None else f'{bag.median / 1e3:.0f} k/s',
+                    None if bag is None or bag.median is None else bag.median >= 150e3))
+    for rate in ('50 Hz', '1 kHz'):
+        r = by.get(f'estimator node added latency, median, {rate}')
+        echo = by.get(f'bare rclpy echo latency, median, {rate}')
+        if r is not None and r.median is not None and echo is not None and echo.median is not None \
+                and echo.median > LIVE_SANE_ECHO_MS:
+            out.append(Goal(f'estimator node added latency ({rate})', '≤ 0.3 ms median over echo',
+                            f'{r.median:.3f} ms, but the bare echo took {echo.median:.1f} ms: '
+                            'overloaded machine, re-run', None))
+            continue
+        out.append(Goal(f'estimator node added latency ({rate})', '≤ 0.3 ms median over echo',
+                        '-' if r is None or r.median is None else f'{r.median:.3f} ms',
+                        None if r is None or r.median is None else r.median <= 0.3))
+    r = by.get('estimator node, highest rate without loss')
+    out.append(Goal('estimator node keeps up', '≥ 2 k samples/s, no loss',
+                    '-' if r is None or r.median is None else f'{r.median:.0f} samples/s',
+                    None if r is None or r.median is None else r.median >= 2000))
+    return out
+
+
+def _markdown(head: list[str], rows: list[list[str]]) -> str:
+    def esc(c: str) -> str:
+        return c.replace('|', '\\|')
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    lines += ['| ' + ' | '.join(esc(c) for c in r) + ' |' for r in rows]
+    return '\n'.join(lines)
+
+
+def _table(head: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    lines = ['  '.join(h.ljust(w) for h, w in zip(head, widths)).rstrip(),
+             '  '.join('-' * w for w in widths)]
+    lines += ['  '.join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    return '\n'.join(lines)
+
+
+def machine() -> dict[str, Any]:
+    info: dict[str, Any] = {
+        'platform': platform.platform(), 'python': platform.python_version(),
+        'cpus': os.cpu_count(), 'numpy': np.__version__,
+    }
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                info['cpu'] = line.split(':', 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import numba
+        info['numba'] = numba.__version__
+    except ImportError:
+        info['numba'] = None
+    try:
+        import filterpy  # type: ignore[import-untyped]
+        info['filterpy'] = filterpy.__version__
+    except ImportError:
+        info['filterpy'] = None
+    for key in ('OPENBLAS_CORETYPE', 'OPENBLAS_L2_SIZE', 'OMP_NUM_THREADS', 'SANDWICH_NO_NUMBA'):
+        if os.environ.get(key):
+            info[key] = os.environ[key]
+    return info
+
+
+def _load() -> list[float] | None:
+    try:
+        return [float(v) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def _bench_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--model', default='xaxis', help='built-in model or model file (default xaxis)')
+    p.add_argument('--repeats', type=int, default=9, help='repeats per figure (default 9)')
+    p.add_argument('--quick', action='store_true', help='shorter runs, a 10-minute bag, fewer repeats (about a minute)')
+    p.add_argument('--only', default=','.join(SECTIONS),
+                   help=f'comma-separated sections (default all: {",".join(SECTIONS)})')
+    p.add_argument('--json', action='store_true', help='print a JSON object instead of the table')
+    p.add_argument('--markdown', action='store_true',
+                   help='print Markdown tables (for the README) instead of plain text')
+
+
+@command('bench', 'Speed of the estimators against peers (FilterPy, numpy, C, rosbags, rclpy echo)',
+         _bench_args)
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .model import load_model
+
+    sections = [s for s in args.only.split(',') if s]
+    unknown = [s for s in sections if s not in SECTIONS]
+    if unknown:
+        print(f'ERROR: --only: unknown section {unknown[0]!r} (expected {", ".join(SECTIONS)})',
+              file=sys.stderr)
+        return 2
+    repeats = max(3, args.repeats if not args.quick else min(args.repeats, 5))
+    model = load_model(args.model)
+    t_start = time.time()
+    load_start = _load()
+    rows: list[Row] = []
+    extra: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix='sandwich-bench-') as tmpdir:
+        tmp = Path(tmpdir)
+        for section in sections:
+            if not args.json:
+                print(f'… {section}', file=sys.stderr, flush=True)
+            if section == 'step':
+                r, e = bench_step(model, repeats, quick=args.quick)
+            elif section == 'sequence':
+                r, e = bench_sequence(model, repeats, quick=args.quick, tmp=tmp)
+            elif section == 'batch':
+                r, e = bench_batch(model, repeats, quick=args.quick)
+            elif section == 'bag':
+                r, e = bench_bag(repeats, quick=args.quick, tmp=tmp)
+            else:
+                r, e = bench_live(quick=args.quick)
+            rows += r
+            extra[section] = e
+    gl = goals(rows)
+    result = {
+        'command': 'sandwich bench ' + ' '.join(sys.argv[2:] if sys.argv[1:2] == ['bench'] else []),
+        'date': time.strftime('%Y-%m-%d %H:%M:%S %z'),
+        'seconds': round(time.time() - t_start, 1),
+        'model': model.name, 'machine': machine(),
+        'load_average': {'start': load_start, 'end': _load()},
+        'rows': [asdict(r) for r in rows],
+        'goals': [asdict(g) for g in gl],
+        'checks': extra,
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    m = machine()
+    load_end = _load()
+    print(f'sandwich bench — model {model.name} (n = {model.n}), {result["date"]}, '
+          f'{result["seconds"]} s')
+    print(f'machine: {m.get("cpu", "?")}, {m["cpus"]} cpus, Python {m["python"]}, numpy '
+          f'{m["numpy"]}, numba {m["numba"] or "absent"}, filterpy {m["filterpy"] or "absent"}; '
+          f'load average {load_start and round(load_start[0], 2)} → '
+          f'{load_end and round(load_end[0], 2)}')
+    print('medians over interleaved repeats; spread = 10th–90th percentile; ratios from medians '
+          'of the same run\n')
+    head = ['what', 'median', 'spread', 'unit', 'ratio', 'note']
+    fmt = _markdown if args.markdown else _table
+    for section in sections:
+        sec_rows = [r.cells() for r in rows if r.section == section]
+        if sec_rows:
+            print(f'**{section}**\n' if args.markdown else f'[{section}]')
+            print(fmt(head, sec_rows))
+            print()
+    print('**goals (issue 6)**\n' if args.markdown else '[goals, issue 6]')
+    print(fmt(['goal', 'target', 'measured', 'state'], [g.cells() for g in gl]))
+    checks = {k: v for sec in extra.values() for k, v in sec.items()}
+    if checks:
+        print('\nchecks: ' + ', '.join(f'{k} = {v:.3g}' if isinstance(v, float) else f'{k} = {v}'
+                                      for k, v in checks.items()))
+    return 0
+
+
+if __name__ == '__main__':
+    if len(sys.argv) == 3 and sys.argv[1] == '--live-child':
+        print(json.dumps(_live_child(json.loads(sys.argv[2]))))
+        sys.exit(0)
+    from .cli import main
+    sys.exit(main(['bench', *sys.argv[1:]]))

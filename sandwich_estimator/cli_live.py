@@ -1,0 +1,562 @@
+"""``sandwich`` subcommands over the live nodes: ``demo`` and ``latency``.
+
+Both start DDS, so both first move into a private network namespace that has only loopback
+(DESIGN §6): they re-run themselves under ``unshare -n`` (root) or ``unshare -rn``, and only
+where neither works fall back to loopback-only discovery with a warning.
+
+- ``demo`` (README command 1): ``simulator_node``, ``estimator_node`` (mkf) and a second
+  ``estimator_node`` named ``estimator_kf`` (the conventional kf) run as separate processes
+  on loopback at real time for ~30 s of the X-axis rig, while this process listens; then it
+  prints the samples, the zone time shares, the RMSE of both filters against the
+  simulator's truth, a check that the core on the same samples gives the same estimates,
+  and the latency.
+- ``latency``: ``estimator_node`` in its own process fed at 50 Hz from this one; prints the
+  median and p99 of receive ``joint_states`` → publish ``~/state`` (the node's own figure)
+  and of the round trip seen from here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from . import topics
+from .cli import command
+from .errors import ConfigError, SandwichError
+from .evaluation import l2_rms
+from .model import ZONES, load_model
+
+ESTIMATOR_MODULE = 'sandwich_estimator.ros.estimator_node'
+SIMULATOR_MODULE = 'sandwich_estimator.ros.simulator_node'
+DISCOVERY_TIMEOUT = 60.0
+#: DESIGN §2, xaxis at Q = 1e-4·I, R = 1e-3 (seeds 0–4, 3000 samples): L2 RMSE / the oracle's
+DESIGN_XAXIS = {'mkf': 1.40, 'kf': 4.95}
+
+
+
+class LiveError(SandwichError, RuntimeError):
+    """A live run failed: a node process ended early, or discovery or samples timed out."""
+
+
+# --------------------------------------------------------------------------- the network rule
+
+
+def _private_network() -> bool:
+    return {name for _, name in socket.if_nameindex()} <= {'lo'}
+
+
+def _ip_command() -> str | None:
+    found = shutil.which('ip')
+    if found:
+        return found
+    for candidate in ('/usr/sbin/ip', '/sbin/ip', '/usr/bin/ip', '/bin/ip'):
+        if os.access(candidate, os.X_OK):
+            return candidate
+    return None
+
+
+def ensure_private_network(argv: Sequence[str]) -> str:
+    """Re-run ``sandwich ARGV`` in a loopback-only network namespace unless already in one.
+
+    Returns a description of where this process runs (if it returns at all: on success
+    the process is replaced). Where no namespace can be made, sets loopback-only discovery
+    and warns.
+    """
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ['ROS_STATIC_PEERS'] = ''
+    os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
+    unshare, ip = shutil.which('unshare'), _ip_command()
+    if _private_network():
+        if ip:      # a fresh namespace starts with loopback down
+            subprocess.run([ip, 'link', 'set', 'lo', 'up'], stdin=subprocess.DEVNULL,
+                           capture_output=True, check=False)
+        return 'private network namespace (loopback only)'
+    if unshare and ip:
+        modes = (['-n'] if os.geteuid() == 0 else []) + ['-rn']
+        for mode in modes:
+            probe = subprocess.run([unshare, mode, ip, 'link', 'set', 'lo', 'up'],
+                                   stdin=subprocess.DEVNULL, capture_output=True, check=False)
+            if probe.returncode == 0:
+                os.environ['SANDWICH_NETNS'] = '1'
+                inner = f'{ip} link set lo up && exec "$@"'
+                cmd = [unshare, mode, 'sh', '-c', inner, 'sh', sys.executable, '-c', _MAIN, *argv]
+                sys.stdout.flush()
+                sys.stderr.flush()
+                _exec(cmd)
+    print('WARNING: cannot create a private network namespace (unshare -n / -rn failed, or '
+          "no 'ip'); running with loopback-only discovery only "
+          f'(ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, ROS_DOMAIN_ID={os.environ["ROS_DOMAIN_ID"]})',
+          file=sys.stderr)
+    return 'loopback-only discovery (no private network namespace)'
+
+
+#: run ``sandwich ARGV`` (``python -m sandwich_estimator.cli`` would register the subcommands
+#: into a second copy of the module)
+_MAIN = 'import sys; from sandwich_estimator.cli import main; sys.exit(main(sys.argv[1:]))'
+
+
+def _exec(cmd: list[str]) -> NoReturn:
+    os.execv(cmd[0], cmd)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _quantiles_ms(values_ns: Sequence[float]) -> dict[str, float]:
+    if len(values_ns) == 0:
+        return {'p50': math.nan, 'p99': math.nan, 'max': math.nan, 'n': 0}
+    a = np.asarray(values_ns, dtype=float) / 1e6
+    return {'p50': float(np.median(a)), 'p99': float(np.quantile(a, 0.99)),
+            'max': float(np.max(a)), 'n': int(a.size)}
+
+
+def _node_cmd(module: str, *ros_args: str) -> list[str]:
+    return [sys.executable, '-m', module, '--ros-args', '--log-level', 'warn', *ros_args]
+
+
+class _Processes:
+    """The node processes of a run; stops them all (SIGINT) and reports bad exits."""
+
+    def __init__(self, log_dir: Path) -> None:
+        from .testing.harness import NodeProcess
+
+        self._cls = NodeProcess
+        self.log_dir = log_dir
+        self.procs: list[Any] = []
+
+    def start(self, name: str, cmd: list[str]) -> Any:
+        env = dict(os.environ, PYTHONUNBUFFERED='1')
+        proc = self._cls(name, cmd, log_dir=self.log_dir, env=env, require_private=False)
+        self.procs.append(proc)
+        return proc
+
+    def check_alive(self) -> bool:
+        for p in self.procs:
+            if p.returncode is not None:
+                msg = f'{p.name} ended early with exit code {p.returncode}: {_last_line(p)}'
+                raise LiveError(msg)
+        return True
+
+    def stop(self) -> list[str]:
+        problems = []
+        for p in reversed(self.procs):
+            code = p.stop(signal.SIGINT)
+            if code != 0 or 'Traceback' in p.stderr():
+                problems.append(f'{p.name} exited with code {code}: {_last_line(p)}')
+        return problems
+
+
+def _last_line(p: Any) -> str:
+    lines = [line for line in p.stderr().splitlines() if line.strip()]
+    return lines[-1] if lines else '(no output)'
+
+
+def _harness() -> Any:
+    from .testing.harness import Harness
+
+    return Harness(require_private=False)
+
+
+def _diag_latency(diags: Any, node: str) -> dict[str, float]:
+    """The node's own latency figures from its last /diagnostics message."""
+    from .ros import conversions as conv
+
+    name = f'/{node}: state estimate'
+    for msg in reversed(diags.messages):
+        for status in msg.status:
+            if status.name == name:
+                v = conv.status_values(status)
+                return {'p50': float(v.get('latency p50 (ms)', 'nan')),
+                        'p99': float(v.get('latency p99 (ms)', 'nan')),
+                        'samples': float(v.get('samples', 'nan')),
+                        'skipped': float(v.get('skipped', 'nan')),
+                        'gaps': float(v.get('gaps', 'nan'))}
+    return {'p50': math.nan, 'p99': math.nan, 'samples': math.nan, 'skipped': math.nan,
+            'gaps': math.nan}
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def _demo_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--seconds', type=float, default=30.0,
+                   help='how long the simulator runs, in s of real time (default 30)')
+    p.add_argument('--model', default='xaxis', help='built-in model or model file (default xaxis)')
+    p.add_argument('--seed', type=int, default=1, help='seed of the plant noise (default 1)')
+    p.add_argument('--burn-in', type=int, default=200,
+                   help='samples dropped from the RMSE (default 200)')
+    p.add_argument('--json', action='store_true', help='print a JSON object instead of text')
+
+
+@dataclass
+class DemoResult:
+    model: str
+    seconds: float
+    seed: int
+    network: str
+    domain_id: str
+    samples: int = 0
+    rate_hz: float = math.nan
+    estimates: dict[str, int] = field(default_factory=dict)
+    skipped: dict[str, float] = field(default_factory=dict)
+    gaps: dict[str, float] = field(default_factory=dict)
+    zone_shares: dict[str, dict[int, float]] = field(default_factory=dict)
+    burn_in: int = 200
+    rmse: dict[str, list[float]] = field(default_factory=dict)
+    l2: dict[str, float] = field(default_factory=dict)
+    rmse_samples: int = 0
+    scored_samples: dict[str, int] = field(default_factory=dict)
+    offline_max_diff: dict[str, float] = field(default_factory=dict)
+    latency_node: dict[str, dict[str, float]] = field(default_factory=dict)
+    latency_listener: dict[str, dict[str, float]] = field(default_factory=dict)
+    state_names: list[str] = field(default_factory=list)
+    n1: int = 0
+    problems: list[str] = field(default_factory=list)
+
+
+def run_demo(*, model_name: str, seconds: float, seed: int, burn_in: int, network: str,
+             log: Any = print) -> DemoResult:
+    """Run the demo's processes and listen; the figures (see :func:`format_demo`)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64, UInt8
+
+    model = load_model(model_name)          # a bad model fails here, before any process
+    result = DemoResult(model=model.name, seconds=seconds, seed=seed, network=network,
+                        domain_id=os.environ.get('ROS_DOMAIN_ID', '0'), burn_in=burn_in,
+                        state_names=model.state_names, n1=model.n1)
+    names = {'mkf': topics.DEFAULT_ESTIMATOR, 'kf': f'{topics.DEFAULT_ESTIMATOR}_kf'}
+    with tempfile.TemporaryDirectory(prefix='sandwich-demo-') as tmp, _harness() as h:
+        procs = _Processes(Path(tmp))
+        joint = h.collect(JointState, topics.JOINT_STATES)
+        truth = h.collect(JointState, topics.TRUTH_STATE)
+        truth_zone = h.collect(UInt8, topics.TRUTH_ZONE)
+        truth_v = h.collect(Float64, topics.TRUTH_BACKLASH)
+        states = {f: h.collect(JointState, topics.estimator_topic(n, topics.EST_STATE))
+                  for f, n in names.items()}
+        zone = h.collect(UInt8, topics.estimator_topic(names['mkf'], topics.EST_ZONE))
+        diags = h.collect(DiagnosticArray, topics.DIAGNOSTICS)
+        try:
+            t0 = time.monotonic()
+            for f, n in names.items():
+                procs.start(n, _node_cmd(ESTIMATOR_MODULE, '-r', f'__node:={n}',
+                                         '-p', f'filter:={f}', '-p', f'model:={model_name}'))
+            h.spin_until(lambda: procs.check_alive() and all(
+                c.subscription.get_publisher_count() >= 1 for c in states.values()),
+                timeout_sec=DISCOVERY_TIMEOUT, what='the estimators')
+            # the two estimators and this listener subscribe joint_states
+            procs.start('simulator', _node_cmd(
+                SIMULATOR_MODULE, '-p', f'model:={model_name}', '-p', f'seed:={seed}',
+                '-p', 'wait_for_subscribers:=3'))
+            h.spin_until(lambda: procs.check_alive() and len(joint) > 0,
+                         timeout_sec=DISCOVERY_TIMEOUT, what='the first sample')
+            log(f'  nodes up and connected after {time.monotonic() - t0:.1f} s; '
+                f'running {seconds:g} s at real time')
+            start = time.monotonic()
+            for report in [*np.arange(10.0, seconds, 10.0), seconds]:
+                h.spin_until(lambda until=float(report): procs.check_alive() and (
+                    time.monotonic() - start >= until),
+                    timeout_sec=seconds + 10.0, what='the run')
+                if report < seconds:
+                    log(f'  {report:4.0f} s: {len(joint)} samples')
+            procs.procs[-1].stop(signal.SIGINT)      # the simulator first: no new samples
+            h.settle([joint, truth, truth_zone, truth_v, zone, *states.values()])
+            # one more /diagnostics from each estimator, with the final counts
+            n_diag = len(diags)
+            h.spin_until(lambda: len(diags) >= n_diag + 2, timeout_sec=3.0,
+                         what='/diagnostics')
+        finally:
+            result.problems = procs.stop()
+        _demo_figures(result, model, joint, truth, truth_zone, truth_v, zone, states, diags,
+                      names)
+    return result
+
+
+def _demo_figures(result: DemoResult, model: Any, joint: Any, truth: Any, truth_zone: Any,
+                  truth_v: Any, zone: Any, states: dict[str, Any], diags: Any,
+                  names: dict[str, str]) -> None:
+    from .filters import make_estimator
+    from .pipeline import EstimationPipeline, PipelineConfig
+    from .ros import conversions as conv
+
+    result.samples = len(joint)
+    if len(joint) > 1:
+        span = (joint.arrivals_ns[-1] - joint.arrivals_ns[0]) / 1e9
+        result.rate_hz = (len(joint) - 1) / span if span > 0 else math.nan
+    parsed = [conv.parse_joint_state(m, topics.DEFAULT_JOINT) for m in joint.messages]
+    samples = [s for s in parsed if isinstance(s, conv.JointSample)]
+    joint_arrival = {conv.stamp_to_ns(m.header.stamp): t
+                     for m, t in zip(joint.messages, joint.arrivals_ns)}
+    truth_x = {conv.stamp_to_ns(m.header.stamp): np.array(m.position) for m in truth.messages}
+    for label, msgs in (('truth', truth_zone.messages), ('mkf', zone.messages)):
+        z = np.array([m.data for m in msgs])
+        result.zone_shares[label] = {i: float(np.mean(z == i)) if z.size else math.nan
+                                     for i in ZONES}
+    stamps = sorted(truth_x)
+    scored = set(stamps[result.burn_in:])
+    def score(f: str, x_by_stamp: dict[int, np.ndarray], within: set[int] = scored) -> None:
+        errs = [x_by_stamp[s] - truth_x[s] for s in sorted(within & set(x_by_stamp))]
+        if errs:
+            rmse = np.sqrt(np.mean(np.array(errs) ** 2, axis=0))
+            result.rmse[f] = rmse.tolist()
+            result.l2[f] = l2_rms(rmse, model.n1)
+            result.rmse_samples = max(result.rmse_samples, len(errs))
+            result.scored_samples[f] = len(errs)
+
+    for f, c in states.items():
+        result.estimates[f] = len(c)
+        d = _diag_latency(diags, names[f])
+        result.latency_node[f] = {'p50': d['p50'], 'p99': d['p99']}
+        result.skipped[f], result.gaps[f] = d['skipped'], d['gaps']
+        live = {conv.stamp_to_ns(m.header.stamp): (np.array(m.position), t)
+                for m, t in zip(c.messages, c.arrivals_ns)}
+        score(f, {s: x for s, (x, _) in live.items()})
+        result.latency_listener[f] = _quantiles_ms(
+            [t - joint_arrival[s] for s, (_, t) in live.items() if s in joint_arrival])
+        # the core on the very samples the listener received (the estimator got the same)
+        if samples and set(live) == {s.stamp_ns for s in samples}:
+            pipeline = EstimationPipeline(model, PipelineConfig(filter=f))
+            diffs = [np.max(np.abs(o.result.x - live[o.stamp_ns][0]))
+                     for o in (pipeline.process(*s) for s in samples) if o is not None]
+            result.offline_max_diff[f] = float(max(diffs)) if diffs else math.nan
+    # the oracle (offline, told the true zones and v[k−1]): the accuracy limit of DESIGN §2.
+    # truth/zone and truth/backlash_output carry no stamp: the simulator stopped first, so
+    # their last m messages belong to the last m samples (a late subscription misses the
+    # first ones, never the last)
+    m = min(len(truth_zone), len(truth_v), len(samples))
+    tail = samples[len(samples) - m:]
+    period = round(model.sample_time * 1e9)
+    if m > 1 and all(b.stamp_ns - a.stamp_ns == period for a, b in itertools.pairwise(tail)):
+        oracle = make_estimator('oracle', model)
+        run = oracle.run(np.array([s.effort for s in tail]),
+                         np.array([s.velocity for s in tail]) * model.velocity_scale,
+                         truth=(np.array([x.data for x in truth_zone.messages[-m:]]),
+                                np.array([x.data for x in truth_v.messages[-m:]])))
+        # scored after its own burn-in, should it start late
+        own = {s.stamp_ns for s in tail[result.burn_in:]}
+        score('oracle', {s.stamp_ns: x for s, x in zip(tail, run.x)}, scored & own)
+
+
+def format_demo(r: DemoResult) -> str:
+    zone_names = {1: 'up', 2: 'memory', 3: 'down'}
+    lines = [
+        '',
+        (f'samples       {r.samples} from the simulator at {r.rate_hz:.2f} Hz; estimated: '
+         + ', '.join(f'{f} {n}' for f, n in r.estimates.items())
+         + '; skipped ' + ', '.join(f'{f} {_int(v)}' for f, v in r.skipped.items())
+         + '; gaps ' + ', '.join(f'{f} {_int(v)}' for f, v in r.gaps.items())),
+        'zone shares   ' + '   '.join(
+            f'{label}: ' + ', '.join(f'{zone_names[i]} {100 * s:.1f} %' for i, s in shares.items())
+            for label, shares in r.zone_shares.items()),
+        '',
+        (f'RMSE against the simulator\'s truth ({r.rmse_samples} samples after the first '
+         f'{r.burn_in})'),
+    ]
+    head = ['filter', *r.state_names, 'L2 RMS']
+    oracle = r.l2.get('oracle')
+    if oracle:
+        head.append('/ oracle')
+    rows = [[f, *(f'{e:.4g}' for e in rmse), f'{r.l2[f]:.4g}',
+             *([f'{r.l2[f] / oracle:.2f}'] if oracle else [])] for f, rmse in r.rmse.items()]
+    widths = [max(len(x[i]) for x in [head, *rows]) for i in range(len(head))]
+    for row in [head, *rows]:
+        lines.append('  ' + '  '.join(c.ljust(w) for c, w in zip(row, widths)))
+    if oracle:
+        n_oracle = r.scored_samples.get('oracle', 0)
+        lines.append('  oracle: offline, on the same samples, told the true zones and v[k−1] '
+                     '(the accuracy limit)'
+                     + ('' if n_oracle == r.rmse_samples else f'; {n_oracle} samples: the '
+                        'truth topics joined late'))
+    if 'mkf' in r.l2 and 'kf' in r.l2:
+        ratio = r.l2['kf'] / r.l2['mkf']
+        ref = ''
+        if r.model == 'xaxis':
+            ref = (f'   (DESIGN §2, seeds 0–4 x 3000 samples: {DESIGN_XAXIS["kf"]:.2f} / '
+                   f'{DESIGN_XAXIS["mkf"]:.2f} = {DESIGN_XAXIS["kf"] / DESIGN_XAXIS["mkf"]:.2f} '
+                   'at the model\'s noise)')
+        lines.append(f'  L2 RMS kf / mkf: {ratio:.2f}{ref}')
+    if r.offline_max_diff:
+        lines.append('  live = offline: max |x̂ live − x̂ of the core on the same samples| = '
+                     + ', '.join(f'{v:.3g} ({f})' for f, v in r.offline_max_diff.items()))
+    lines += ['', 'latency joint_states → ~/state']
+    for f in r.latency_node:
+        n, e = r.latency_node[f], r.latency_listener[f]
+        lines.append(f'  {f:<4} inside the estimator (receive → publish, last 1000 samples): '
+                     f'p50 {n["p50"]:.3f} ms, p99 {n["p99"]:.3f} ms;  at this listener (~/state arrival '
+                     f'− joint_states arrival): '
+                     f'p50 {e["p50"]:.3f} ms, p99 {e["p99"]:.3f} ms')
+    for problem in r.problems:
+        lines.append(f'WARNING: {problem}')
+    return '\n'.join(lines)
+
+
+def _int(v: float) -> str:
+    return '?' if math.isnan(v) else str(int(v))
+
+
+@command('demo', 'Simulator, MKF and conventional KF estimators live on loopback for ~30 s: '
+         'samples, zone shares, RMSE, latency', _demo_args)
+def cmd_demo(args: argparse.Namespace) -> int:
+    if args.seconds <= 0 or not math.isfinite(args.seconds):
+        raise ConfigError(f'--seconds: expected a number > 0, found {args.seconds}')
+    if args.burn_in < 0:
+        raise ConfigError(f'--burn-in: expected an integer ≥ 0, found {args.burn_in}')
+    load_model(args.model)                  # fail early, before the namespace
+    argv = ['demo', '--seconds', repr(args.seconds), '--model', args.model,
+            '--seed', str(args.seed), '--burn-in', str(args.burn_in)]
+    network = ensure_private_network(argv + (['--json'] if args.json else []))
+    log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
+    log(f'sandwich demo: model {args.model}, seed {args.seed}, simulator + estimator (mkf) + '
+        f'estimator_kf (kf) as processes; {network}, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}')
+    try:
+        result = run_demo(model_name=args.model, seconds=args.seconds, seed=args.seed,
+                          burn_in=args.burn_in, network=network, log=log)
+    except TimeoutError as err:
+        raise LiveError(str(err)) from err
+    if args.json:
+        print(json.dumps(_jsonable(result.__dict__), indent=2))
+    else:
+        print(format_demo(result))
+    return 1 if result.problems else 0
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------- latency
+
+
+def _latency_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--samples', type=int, default=1500,
+                   help='samples to send (default 1500: 30 s at 50 Hz)')
+    p.add_argument('--rate', type=float, default=50.0, help='samples per second (default 50)')
+    p.add_argument('--filter', default='mkf', help='estimator (default mkf)')
+    p.add_argument('--model', default='xaxis', help='built-in model or model file (default xaxis)')
+    p.add_argument('--warmup', type=int, default=50,
+                   help='first samples left out of the figures (default 50)')
+    p.add_argument('--json', action='store_true', help='print a JSON object instead of text')
+
+
+def run_latency(*, model_name: str, filter_name: str, samples: int, rate: float,
+                warmup: int) -> dict[str, Any]:
+    """Feed ``estimator_node`` in its own process; latency figures in ms."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+
+    from .model import excitation_sample
+    from .plant import Plant
+    from .ros import conversions as conv
+    from .testing.harness import reliable_qos
+
+    model = load_model(model_name)
+    plant = Plant(model, seed=0)
+    period_ns = round(model.sample_time * 1e9)
+    sent_ns: dict[int, int] = {}
+    with tempfile.TemporaryDirectory(prefix='sandwich-latency-') as tmp, _harness() as h:
+        procs = _Processes(Path(tmp))
+        name = topics.DEFAULT_ESTIMATOR
+        state = h.collect(JointState, topics.estimator_topic(name, topics.EST_STATE))
+        diags = h.collect(DiagnosticArray, topics.DIAGNOSTICS)
+        pub = h.listener.create_publisher(JointState, topics.JOINT_STATES, reliable_qos(100))
+        try:
+            procs.start(name, _node_cmd(ESTIMATOR_MODULE, '-p', f'model:={model_name}',
+                                        '-p', f'filter:={filter_name}'))
+            h.spin_until(lambda: procs.check_alive() and pub.get_subscription_count() >= 1
+                         and state.subscription.get_publisher_count() >= 1,
+                         timeout_sec=DISCOVERY_TIMEOUT, what='the estimator')
+            t0_ns = time.time_ns()
+
+            def send() -> None:
+                k = plant.k
+                if k >= samples:
+                    return
+                u = excitation_sample(model.excitation, k)
+                y = plant.step(u)[0]
+                stamp = t0_ns + k * period_ns
+                msg = conv.joint_sample_msg(stamp, topics.DEFAULT_JOINT, u,
+                                            y / model.velocity_scale)
+                sent_ns[stamp] = time.monotonic_ns()
+                pub.publish(msg)
+
+            timer = h.listener.create_timer(1.0 / rate, send)
+            h.spin_until(lambda: procs.check_alive() and plant.k >= samples,
+                         timeout_sec=samples / rate + 30.0, what='all samples sent')
+            h.listener.destroy_timer(timer)
+            h.spin_until(lambda: len(state) >= samples, timeout_sec=5.0,
+                         what='the last estimates')
+            n_diag = len(diags)
+            h.spin_until(lambda: len(diags) > n_diag, timeout_sec=3.0, what='/diagnostics')
+        finally:
+            problems = procs.stop()
+    keep = set(sorted(sent_ns)[warmup:])
+    round_trip = [t - sent_ns[s] for s, t in (
+        (conv.stamp_to_ns(m.header.stamp), t) for m, t in zip(state.messages, state.arrivals_ns))
+        if s in keep]
+    node = _diag_latency(diags, name)
+    return {'model': model.name, 'filter': filter_name, 'samples': samples, 'rate_hz': rate,
+            'warmup': warmup, 'received': len(state),
+            'node_ms': {'p50': node['p50'], 'p99': node['p99'], 'window': min(samples, 1000)},
+            'round_trip_ms': _quantiles_ms(round_trip), 'problems': problems}
+
+
+@command('latency', 'Benchmark: receive joint_states → publish ~/state latency of '
+         'estimator_node at 50 Hz across processes', _latency_args)
+def cmd_latency(args: argparse.Namespace) -> int:
+    if args.samples <= args.warmup:
+        raise ConfigError(f'--samples: expected more than --warmup={args.warmup}, '
+                          f'found {args.samples}')
+    if not (math.isfinite(args.rate) and 0 < args.rate <= 10_000):
+        raise ConfigError(f'--rate: expected 0 … 10000, found {args.rate}')
+    from .filters import PRACTICAL
+
+    if args.filter not in PRACTICAL:
+        raise ConfigError(f'--filter: expected one of {", ".join(PRACTICAL)}, found {args.filter!r}')
+    load_model(args.model)
+    argv = ['latency', '--samples', str(args.samples), '--rate', repr(args.rate),
+            '--filter', args.filter, '--model', args.model, '--warmup', str(args.warmup)]
+    network = ensure_private_network(argv + (['--json'] if args.json else []))
+    try:
+        r = run_latency(model_name=args.model, filter_name=args.filter, samples=args.samples,
+                        rate=args.rate, warmup=args.warmup)
+    except TimeoutError as err:
+        raise LiveError(str(err)) from err
+    r['network'] = network
+    if args.json:
+        print(json.dumps(_jsonable(r), indent=2))
+    else:
+        n, e = r['node_ms'], r['round_trip_ms']
+        print(f'sandwich latency: estimator_node ({r["filter"]}, {r["model"]}) in its own '
+              f'process, {r["samples"]} samples at {r["rate_hz"]:g} Hz from this one; {network}')
+        print(f'  receive joint_states → publish ~/state, inside the node '
+              f'(last {n["window"]} samples): median {n["p50"]:.3f} ms, p99 {n["p99"]:.3f} ms')
+        print(f'  publish joint_states → receive ~/state here (two hops, {e["n"]} samples '
+              f'after {r["warmup"]}): median {e["p50"]:.3f} ms, p99 {e["p99"]:.3f} ms, '
+              f'max {e["max"]:.3f} ms')
+        print(f'  estimates received: {r["received"]} of {r["samples"]}')
+        for problem in r['problems']:
+            print(f'WARNING: {problem}')
+    return 1 if r['problems'] else 0

@@ -1,0 +1,288 @@
+"""``estimator_node``: the live estimator, thin glue over :class:`~sandwich_estimator.pipeline.EstimationPipeline`.
+
+Each ``joint_states`` message is parsed for the node's joint (by name) and handed to
+``EstimationPipeline.process(stamp_ns, u [V], velocity [m/s])``, the very code the offline
+bag tools run; what it returns is published:
+
+- ``~/state`` (JointState, ``name`` = the model's state names, ``position`` = x̂[k|k], the
+  stamp of the input sample), ``~/covariance`` (Float64MultiArray, P[k|k] row-major, layout
+  dims ``rows``, ``cols``), ``~/zone`` (UInt8: 1 up, 2 memory, 3 down; the conventional
+  ``kf`` has no zone and publishes 0), ``~/backlash_output`` (Float64 v̂);
+- ``/diagnostics`` every ``diagnostics_period`` s: OK / WARN (samples skipped, gaps) /
+  ERROR (filter re-initialised as unhealthy) / STALE (no samples), with counters, mean NIS,
+  the current zone and the receive → publish latency;
+- ``~/reset`` (std_srvs/Trigger) re-initialises the filter.
+
+A sample the pipeline drops (zero, repeated or old stamp) publishes nothing; one without a
+usable measurement or input still gives a (predict-only) estimate. Stamp gaps become predict
+steps holding the last input, counted as gaps and lost samples.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter, deque
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, UInt8
+from std_srvs.srv import Trigger
+
+from .. import topics
+from ..errors import SandwichError
+from ..pipeline import REJECT_REASONS, EstimationPipeline, Output
+from . import conversions as conv
+from . import signals_deferred
+from .params import (
+    ESTIMATOR_PARAMETERS,
+    EstimatorSettings,
+    declare,
+    estimator_settings,
+    on_set_callback,
+    unknown_overrides,
+)
+
+#: how many recent samples the latency figures in /diagnostics cover
+LATENCY_WINDOW = 1000
+#: reasons a joint_states message is skipped before the pipeline (it never sees them)
+PARSE_SKIPS = (conv.NO_VELOCITY, conv.NO_EFFORT, conv.MALFORMED)
+
+
+class EstimatorNode(Node):
+    """Subscribes ``joint_states``, runs the pipeline, publishes the estimate (see module doc)."""
+
+    def __init__(self, node_name: str = topics.DEFAULT_ESTIMATOR, **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        try:
+            self._values = declare(self, ESTIMATOR_PARAMETERS)
+            self.settings: EstimatorSettings = estimator_settings(self._values)
+        except SandwichError as err:
+            name = self.get_name()
+            self.destroy_node()
+            raise type(err)(f'{name}: {err}') from err
+        for name in unknown_overrides(self, ESTIMATOR_PARAMETERS):
+            self.get_logger().warning(f'parameter {name!r} is not an estimator parameter; ignored')
+        s = self.settings
+        self.pipeline = EstimationPipeline(s.model, s.pipeline)
+        self.filter = s.pipeline.filter
+        self.state_names = s.model.state_names
+        # counters the pipeline does not keep
+        self.messages = 0                       # joint_states messages received
+        self.published = 0                      # estimates published
+        self.manual_resets = 0                  # ~/reset calls
+        self.parse_skipped: Counter[str] = Counter()
+        self.last_zone: int | None = None
+        self.last_stamp_ns: int | None = None
+        self.last_arrival: float | None = None  # time.monotonic() of the last sample
+        self.latency_ns: deque[int] = deque(maxlen=LATENCY_WINDOW)  # receive → ~/state sent
+        self._t_state_ns = 0
+        self._period_counts: dict[str, float] = self._counts()
+
+        out_qos = QoSProfile(depth=s.qos_depth, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.RELIABLE)
+        in_qos = qos_profile_sensor_data if s.qos == 'sensor_data' else out_qos
+        self.pub_state = self.create_publisher(JointState, '~/' + topics.EST_STATE, out_qos)
+        self.pub_cov = self.create_publisher(Float64MultiArray, '~/' + topics.EST_COVARIANCE,
+                                             out_qos)
+        self.pub_zone = self.create_publisher(UInt8, '~/' + topics.EST_ZONE, out_qos)
+        self.pub_v = self.create_publisher(Float64, '~/' + topics.EST_BACKLASH, out_qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self.reset_service = self.create_service(Trigger, '~/' + topics.EST_RESET, self._on_reset)
+        self.sub = self.create_subscription(JointState, topics.JOINT_STATES,
+                                            self._on_joint_states, in_qos)
+        self.diag_timer = self.create_timer(s.diagnostics_period, self.publish_diagnostics)
+        self.add_on_set_parameters_callback(on_set_callback(
+            ESTIMATOR_PARAMETERS, lambda: self._values,
+            lambda values: estimator_settings(values, model=self.settings.model)))
+        self.add_post_set_parameters_callback(self._on_parameters_set)
+        self.get_logger().info(
+            f'{self.filter} estimator for joint {s.joint!r} of model {s.model.name} on '
+            f'{self.sub.topic_name} ({s.qos}); publishing {self.pub_state.topic_name}')
+
+    # ----------------------------------------------------------------- samples
+    def _on_joint_states(self, msg: JointState) -> None:
+        t_in = time.perf_counter_ns()
+        self.messages += 1
+        sample = conv.parse_joint_state(msg, self.settings.joint)
+        if isinstance(sample, str):
+            self.parse_skipped[sample] += 1
+            if sample != conv.OTHER_JOINT:      # other joints on a shared topic are normal
+                self.get_logger().warning(
+                    f'joint_states skipped ({sample}) for joint {self.settings.joint!r}',
+                    throttle_duration_sec=5.0)
+            return
+        self.last_arrival = time.monotonic()
+        out = self.pipeline.process(sample.stamp_ns, sample.effort, sample.velocity)
+        if out is None:
+            self.get_logger().warning(
+                f'sample at stamp {sample.stamp_ns} ns dropped '
+                f'(skipped so far: {dict(self.pipeline.rejected)})', throttle_duration_sec=5.0)
+            return
+        self.publish_output(out)
+        self.latency_ns.append(self._t_state_ns - t_in)
+        if out.rejected:
+            self.get_logger().warning(
+                f'sample at stamp {out.stamp_ns} ns: {out.rejected}, predicted only',
+                throttle_duration_sec=5.0)
+
+    def publish_output(self, out: Output) -> None:
+        """Publish one pipeline output on ``~/state`` (first), covariance, zone, backlash."""
+        r = out.result
+        self.pub_state.publish(conv.state_msg(out.stamp_ns, self.state_names, r.x))
+        self._t_state_ns = time.perf_counter_ns()
+        self.pub_cov.publish(conv.covariance_msg(r.P))
+        self.pub_zone.publish(conv.zone_msg(r.zone))
+        self.pub_v.publish(conv.float_msg(r.v))
+        self.published += 1
+        self.last_zone = int(r.zone)
+        self.last_stamp_ns = out.stamp_ns
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.pipeline.reset()
+        self.manual_resets += 1
+        response.success = True
+        response.message = (f'{self.filter} filter re-initialised (x̂ = x̂0, P = P0); '
+                            'the next sample starts it afresh')
+        self.get_logger().info(response.message)
+        return response
+
+    # ----------------------------------------------------------------- diagnostics
+    def _counts(self) -> dict[str, float]:
+        p = self.pipeline
+        return {
+            'skipped': p.skipped + sum(self.parse_skipped[r] for r in PARSE_SKIPS),
+            'gaps': p.gaps, 'lost': p.lost, 'resets': p.resets,
+            'unhealthy': p.rejected.get('unhealthy', 0),
+            'nis_sum': p.nis_sum, 'nis_count': p.nis_count,
+        }
+
+    def latency_ms(self, q: float) -> float:
+        """Quantile ``q`` of the recent receive → ``~/state`` publish times, in ms."""
+        if not self.latency_ns:
+            return float('nan')
+        return float(np.quantile(np.fromiter(self.latency_ns, dtype=float), q)) / 1e6
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """The node's health now; the WARN/ERROR checks cover the time since the last call."""
+        p = self.pipeline
+        s = self.settings
+        counts = self._counts()
+        d = {k: counts[k] - self._period_counts[k] for k in counts}
+        self._period_counts = counts
+        joint = s.joint
+        if self.last_arrival is None:
+            level, message = conv.LEVEL_STALE, f'no samples of joint {joint!r} yet'
+        elif (age := time.monotonic() - self.last_arrival) > s.stale_timeout:
+            level, message = conv.LEVEL_STALE, f'no samples of joint {joint!r} for {age:.1f} s'
+        elif d['unhealthy']:
+            level = conv.LEVEL_ERROR
+            message = f'filter unhealthy, re-initialised {int(d["unhealthy"])} time(s)'
+        elif d['skipped'] or d['gaps'] or d['resets']:
+            level = conv.LEVEL_WARN
+            parts = []
+            if d['skipped']:
+                parts.append(f'{int(d["skipped"])} sample(s) skipped')
+            if d['gaps']:
+                parts.append(f'{int(d["gaps"])} gap(s), {int(d["lost"])} lost sample(s)')
+            if d['resets']:
+                parts.append(f're-initialised {int(d["resets"])} time(s) after a silence')
+            message = ', '.join(parts)
+        else:
+            level, message = conv.LEVEL_OK, f'{self.filter} estimating'
+        period_nis = d['nis_sum'] / d['nis_count'] if d['nis_count'] else float('nan')
+        values: dict[str, Any] = {
+            'filter': self.filter,
+            'model': s.model.name,
+            'joint': joint,
+            'messages': self.messages,
+            'samples': p.samples,
+            'estimates': self.published,
+            'skipped': int(counts['skipped']),
+        }
+        for reason in (*REJECT_REASONS, *sorted(set(p.rejected) - set(REJECT_REASONS))):
+            values[f'skipped {reason}'] = p.rejected.get(reason, 0)
+        for reason in PARSE_SKIPS:
+            values[f'skipped {reason}'] = self.parse_skipped[reason]
+        values.update({
+            'ignored other joints': self.parse_skipped[conv.OTHER_JOINT],
+            'gaps': p.gaps,
+            'lost': p.lost,
+            'resets': p.resets,
+            'manual resets': self.manual_resets,
+            'mean NIS': p.mean_nis,
+            'mean NIS last period': period_nis,
+            'zone': '-' if self.last_zone is None else self.last_zone,
+            'last stamp (ns)': '-' if self.last_stamp_ns is None else self.last_stamp_ns,
+            'latency p50 (ms)': self.latency_ms(0.5),
+            'latency p99 (ms)': self.latency_ms(0.99),
+        })
+        return conv.diagnostic_status(f'{self.get_fully_qualified_name()}: state estimate',
+                                      level, message, joint, values)
+
+    def publish_diagnostics(self) -> None:
+        status = self.diagnostic_status()
+        self.pub_diag.publish(conv.diagnostic_array(self.get_clock().now().nanoseconds, [status]))
+
+    # ----------------------------------------------------------------- parameters
+    def _on_parameters_set(self, params: list[Parameter]) -> None:
+        values: Mapping[str, Any] = {**self._values, **{
+            p.name: p.value for p in params if p.name in self._values}}
+        if values == self._values:
+            return
+        old = self.settings
+        self._values = dict(values)
+        self.settings = estimator_settings(self._values, model=old.model)
+        self.pipeline.config = self.settings.pipeline   # gap_factor, max_fill; filter is read-only
+        if self.settings.diagnostics_period != old.diagnostics_period:
+            self.destroy_timer(self.diag_timer)
+            self.diag_timer = self.create_timer(self.settings.diagnostics_period,
+                                                self.publish_diagnostics)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Spin one :class:`EstimatorNode` until SIGINT or SIGTERM; the exit code.
+
+    A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
+    line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
+    """
+    with signals_deferred() as pending:     # see there: no signal while the node is built
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            node = EstimatorNode()
+        except SandwichError as err:
+            print(f'ERROR: {err}', file=sys.stderr)
+            rclpy.try_shutdown()
+            return 2
+    try:
+        if not pending:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT/SIGTERM shut the context down under a callback or the executor, which
+        # then raise RCLError ('context is invalid'): a clean end all the same
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

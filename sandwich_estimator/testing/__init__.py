@@ -1,0 +1,1 @@
+"""Test helpers: the launch-free harness (:mod:`sandwich_estimator.testing.harness`)."""

@@ -1,0 +1,406 @@
+"""bags.py: messages, reading with reasons, atomic MCAP writing, offline estimation, metrics.
+
+No rclpy here: the bag layer and the offline path must work without ROS.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import yaml
+
+from sandwich_estimator import bags, topics
+from sandwich_estimator.errors import BagError
+from sandwich_estimator.filters import FilterConfig
+from sandwich_estimator.model import load_model
+from sandwich_estimator.pipeline import EstimationPipeline, PipelineConfig
+
+T_NS = 20_000_000
+BASE = bags.BASE_STAMP_NS
+
+
+def _experiment(tmp_path: Path, samples: int = 300, name: str = 'xaxis_square_sine') -> Path:
+    path = tmp_path / f'{name}_{samples}'
+    bags.write_experiment(path, bags.SCENARIOS[name], samples=samples)
+    return path
+
+
+def _js(stamp: int, names=('x_axis',), velocity=(0.001,), effort=(0.5,)) -> bytes:
+    return bags.joint_state(stamp, list(names), velocity=list(velocity), effort=list(effort))
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _fake(names, velocity, effort, sec=1, nanosec=5):
+    return SimpleNamespace(name=names, velocity=velocity, effort=effort,
+                           header=SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec)))
+
+
+@pytest.mark.parametrize(('msg', 'reason'), [
+    (_fake(['x_axis'], [0.1], [2.0]), None),
+    (_fake(['y', 'x_axis'], [0.0, 0.1], [0.0, 2.0]), None),
+    (_fake(['y'], [0.1], [2.0]), 'other_joint'),
+    (_fake([], [0.1], [2.0]), 'other_joint'),
+    (_fake(['y', 'x_axis'], [0.1], [1.0, 2.0]), 'no_velocity'),
+    (_fake(['x_axis'], [], []), 'no_velocity'),
+    (_fake(['x_axis'], [0.1], []), 'no_effort'),
+    (_fake(['x_axis'], [0.1], [2.0], sec='bad'), 'malformed'),
+    (SimpleNamespace(name=None), 'malformed'),
+])
+def test_joint_sample_picks_the_joint_by_name_or_gives_the_reason(msg, reason) -> None:
+    r = bags.joint_sample(msg, 'x_axis')
+    assert r.reason == reason
+    if reason is None:
+        assert (r.stamp_ns, r.u, r.velocity) == (1_000_000_005, 2.0, 0.1)
+
+
+def test_joint_sample_passes_non_finite_values_on_to_the_pipeline() -> None:
+    r = bags.joint_sample(_fake(['x_axis'], [math.nan], [math.inf]), 'x_axis')
+    assert r.reason is None and math.isnan(r.velocity) and math.isinf(r.u)
+
+
+def test_joint_sample_agrees_with_the_live_nodes_parser() -> None:
+    conv = pytest.importorskip('sandwich_estimator.ros.conversions')
+    cases = [_fake(['x_axis'], [0.1], [2.0]), _fake(['y'], [0.1], [2.0]),
+             _fake(['x_axis'], [], [2.0]), _fake(['x_axis'], [0.1], []),
+             _fake(['x_axis'], [], []), _fake(['a', 'x_axis'], [0.3, 0.4], [1.0, 2.0])]
+    for msg in cases:
+        live = conv.parse_joint_state(msg, 'x_axis')
+        off = bags.joint_sample(msg, 'x_axis')
+        if isinstance(live, str):
+            assert off.reason == live
+        else:
+            assert off.reason is None
+            assert (off.stamp_ns, off.u, off.velocity) == tuple(live)
+
+
+def test_messages_round_trip_through_cdr() -> None:
+    data = bags.joint_state(BASE + 7, ['a', 'b'], position=[1.5, -2.0])
+    msg = bags.deserialize(data, bags.JOINT_STATE)
+    assert bags.stamp_ns_of(msg) == BASE + 7
+    assert list(msg.name) == ['a', 'b'] and msg.position.tolist() == [1.5, -2.0]
+    P = np.arange(16.0).reshape(4, 4)
+    cov = bags.deserialize(bags.covariance_array(P), bags.FLOAT64_ARRAY)
+    assert [(d.label, d.size, d.stride) for d in cov.layout.dim] == [('rows', 4, 16), ('cols', 4, 4)]
+    assert np.array_equal(np.asarray(cov.data).reshape(4, 4), P)
+    assert bags.deserialize(bags.uint8(3), bags.UINT8).data == 3
+    assert bags.deserialize(bags.float64(0.25), bags.FLOAT64).data == 0.25
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def test_bag_writer_writes_jazzy_metadata_and_an_mcap_file_both_readers_read(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    path = tmp_path / 'b'
+    with bags.BagWriter(path, custom_data={'k': 'v'}) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        w.add_topic('/truth/zone', bags.UINT8)
+        for k in range(250):
+            w.write('/joint_states', BASE + k * T_NS, _js(BASE + k * T_NS))
+            if k % 2 == 0:
+                w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
+    meta = yaml.safe_load((path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
+    assert meta['relative_file_paths'] == ['b.mcap'] and (path / 'b.mcap').is_file()
+    counts = {t['topic_metadata']['name']: t['message_count'] for t in meta['topics_with_message_count']}
+    assert counts == {'/joint_states': 250, '/truth/zone': 125}
+    assert meta['message_count'] == 375 and meta['files'][0]['message_count'] == 375
+    assert meta['custom_data'] == {'k': 'v'}
+    assert meta['starting_time']['nanoseconds_since_epoch'] == BASE
+    assert meta['duration']['nanoseconds'] == 249 * T_NS
+    for t in meta['topics_with_message_count']:
+        assert t['topic_metadata']['type_description_hash'].startswith('RIHS01_')
+    # the mcap reader: same messages, zstd chunks, the ros2 profile
+    with open(path / 'b.mcap', 'rb') as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == 'ros2'
+        summary = reader.get_summary()
+        assert {c.compression for c in summary.chunk_indexes} == {'zstd'}
+        mcap_msgs = [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in reader.iter_messages()]
+    ros_msgs = [(t, log, data) for t, _, log, data in bags.iter_raw(path)]
+    assert sorted(mcap_msgs) == sorted(ros_msgs) and len(ros_msgs) == 375
+    assert list(tmp_path.iterdir()) == [path]     # no temporary directory left
+
+
+def test_bag_writer_leaves_nothing_on_error_and_never_replaces_other_directories(tmp_path: Path) -> None:
+    path = tmp_path / 'out'
+    with pytest.raises(ZeroDivisionError), bags.BagWriter(path) as w:
+        w.add_topic('/x', bags.UINT8)
+        w.write('/x', BASE, bags.uint8(1))
+        _ = 1 / 0
+    assert list(tmp_path.iterdir()) == []
+    with bags.BagWriter(path) as w:
+        w.add_topic('/x', bags.UINT8)
+        w.write('/x', BASE, bags.uint8(1))
+    with pytest.raises(BagError, match=f'{path}: already exists'):
+        bags.BagWriter(path).open()
+    with bags.BagWriter(path, overwrite=True) as w:            # replacing a bag is allowed
+        w.add_topic('/y', bags.UINT8)
+        w.write('/y', BASE, bags.uint8(2))
+    assert set(bags.bag_info(path).topics) == {'/y'}
+    other = tmp_path / 'home'
+    other.mkdir()
+    (other / 'precious.txt').write_text('keep')
+    with pytest.raises(BagError, match='not a bag directory; not replacing it'):
+        bags.BagWriter(other, overwrite=True).open()
+    assert (other / 'precious.txt').read_text() == 'keep'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['home', 'out']
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def test_read_joint_states_counts_malformed_messages_by_reason(tmp_path: Path) -> None:
+    path = tmp_path / 'js'
+    with bags.BagWriter(path) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        stamps = [BASE + k * T_NS for k in range(8)]
+        msgs = [
+            _js(stamps[0], velocity=[0.002], effort=[1.0]),
+            _js(stamps[1], names=['other']),
+            _js(stamps[2], velocity=[], effort=[1.0]),
+            _js(stamps[3], velocity=[0.1], effort=[]),
+            _js(stamps[4])[:10],                                   # truncated CDR
+            _js(stamps[5], names=['y', 'x_axis'], velocity=[9.0, 0.003], effort=[9.0, 1.5]),
+            _js(stamps[6], velocity=[math.nan], effort=[1.0]),     # NaN: the pipeline counts it
+            _js(stamps[7], velocity=[0.004], effort=[2.0]),
+        ]
+        for s, m in zip(stamps, msgs):
+            w.write('/joint_states', s, m)
+    js = bags.read_joint_states(path)
+    assert js.topic == '/joint_states' and js.joint == 'x_axis' and js.messages == 8
+    assert js.malformed == {'other_joint': 1, 'no_velocity': 1, 'no_effort': 1, 'malformed': 1}
+    assert js.stamp_ns.tolist() == [stamps[0], stamps[5], stamps[6], stamps[7]]
+    assert js.u.tolist() == [1.0, 1.5, 1.0, 2.0]
+    assert js.velocity[[0, 1, 3]].tolist() == [0.002, 0.003, 0.004] and math.isnan(js.velocity[2])
+    other = bags.read_joint_states(path, joint='other')
+    assert len(other) == 1
+    with pytest.raises(BagError, match=r"no /joint_states message has joint 'z' \(joints found: "
+                                       r"other, x_axis, y\); choose one with --joint"):
+        bags.read_joint_states(path, joint='z')
+
+
+def test_read_joint_states_finds_a_namespaced_topic_or_names_the_choice(tmp_path: Path) -> None:
+    path = tmp_path / 'ns'
+    with bags.BagWriter(path) as w:
+        for t in ('/x/joint_states', '/y/joint_states'):
+            w.add_topic(t, bags.JOINT_STATE)
+            w.write(t, BASE, _js(BASE))
+    with pytest.raises(BagError, match='several joint_states topics .*choose one with --topic'):
+        bags.read_joint_states(path)
+    assert bags.read_joint_states(path, topic='y/joint_states').topic == '/y/joint_states'
+    with pytest.raises(BagError, match='no topic /z'):
+        bags.read_joint_states(path, topic='/z')
+
+
+@pytest.mark.parametrize('damage', ['missing', 'no_metadata', 'garbage_mcap', 'truncated_mcap',
+                                    'garbage_metadata', 'plain_file'])
+def test_a_missing_or_corrupt_bag_is_one_bag_error_naming_the_file(tmp_path: Path, damage: str) -> None:
+    good = _experiment(tmp_path, samples=2000)
+    path = tmp_path / 'bad'
+    if damage != 'missing':
+        import shutil
+        shutil.copytree(good, path)
+        mcap = path / f'{good.name}.mcap'
+        if damage == 'no_metadata':
+            (path / 'metadata.yaml').unlink()
+        elif damage == 'garbage_mcap':
+            mcap.write_bytes(b'\x89MCAP0\r\n' + bytes(range(256)) * 50)
+        elif damage == 'truncated_mcap':
+            data = mcap.read_bytes()
+            mcap.write_bytes(data[:len(data) // 2])
+        elif damage == 'garbage_metadata':
+            (path / 'metadata.yaml').write_text('rosbag2_bagfile_information: [1, 2\n')
+        elif damage == 'plain_file':
+            import shutil
+            shutil.rmtree(path)
+            path.write_text('not a bag')
+    with pytest.raises(BagError) as info:
+        bags.read_joint_states(path)
+    text = str(info.value)
+    assert text.startswith(f'{path}: ') and '\n' not in text
+
+
+def test_read_truth_gives_one_row_per_sample(tmp_path: Path) -> None:
+    path = _experiment(tmp_path, samples=50)
+    tr = bags.read_truth(path)
+    assert tr.names == ['x11', 'x12', 'x21', 'x22'] and tr.x.shape == (50, 4)
+    assert np.array_equal(tr.stamp_ns, BASE + T_NS * np.arange(50))
+    assert set(np.unique(tr.zone)) <= {1, 2, 3} and np.all(np.isfinite(tr.v))
+    with pytest.raises(BagError, match='no /truth/state topic'):
+        bags.read_truth(_only_joint_states(tmp_path))
+
+
+def _only_joint_states(tmp_path: Path) -> Path:
+    path = tmp_path / 'only_js'
+    with bags.BagWriter(path) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        w.write('/joint_states', BASE, _js(BASE))
+    return path
+
+
+def test_placement_by_position_when_counts_match_else_by_nearest_log_time() -> None:
+    ref = np.array([0, 10, 20, 30])
+    # bunched arrival (a busy recorder): one per sample, so by position
+    assert bags._placement(np.array([31, 32, 33, 34]), ref).tolist() == [0, 1, 2, 3]
+    # one missing: nearest log time
+    assert bags._placement(np.array([1, 19, 29]), ref).tolist() == [0, 2, 3]
+
+
+# --------------------------------------------------------------------------- offline estimation
+
+
+def test_estimate_bag_feeds_each_sample_to_the_pipeline_as_the_live_node_does(tmp_path: Path) -> None:
+    src = tmp_path / 'irregular'
+    model = load_model('xaxis')
+    rng = np.random.default_rng(3)
+    stamps = [BASE + k * T_NS for k in range(60)]
+    stamps[10] = stamps[9]                         # duplicate stamp
+    del stamps[30:33]                              # a gap of three samples
+    stamps.insert(40, BASE)                        # an old stamp
+    with bags.BagWriter(src) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        for i, s in enumerate(stamps):
+            vel = math.nan if i == 20 else float(rng.normal(0.0, 0.01))
+            w.write('/joint_states', BASE + i * T_NS,
+                    _js(s, velocity=[vel], effort=[float(rng.normal())]))
+    out = tmp_path / 'est'
+    summary = bags.estimate_bag(src, out, model=model, filters=['mkf', 'kf'])
+    js = bags.read_joint_states(src)
+    estimates = bags.read_estimates(out)
+    assert set(estimates) == {'mkf', 'kf'}
+    for f in ('mkf', 'kf'):
+        pipe = EstimationPipeline(model, PipelineConfig(filter=f))
+        expected = [o for o in (pipe.process(int(s), float(u), float(v))
+                                for s, u, v in zip(js.stamp_ns, js.u, js.velocity)) if o is not None]
+        got = estimates[f]
+        assert len(got) == len(expected) == len(stamps) - 2
+        assert got.stamp_ns.tolist() == [o.stamp_ns for o in expected]
+        assert np.array_equal(got.x, np.array([o.result.x for o in expected]))
+        assert np.array_equal(got.P, np.array([o.result.P for o in expected]))
+        assert got.zone.tolist() == [o.result.zone for o in expected]
+        assert np.array_equal(got.v, np.array([o.result.v for o in expected]))
+        nu = np.array([o.result.innovation for o in expected])
+        assert np.array_equal(np.isnan(got.innovation), np.isnan(nu))
+        assert summary.pipelines[f].rejected == pipe.rejected
+        # the duplicate leaves one sample missing, the deletion three
+        assert summary.pipelines[f].gaps == pipe.gaps == 2 and pipe.lost == 4
+    assert dict(summary.pipelines['mkf'].rejected) == {'duplicate_stamp': 1, 'old_stamp': 1,
+                                                       'bad_velocity': 1}
+    info = bags.bag_info(out)
+    assert json.loads(info.custom[bags.META_FILTERS]) == {'mkf': 'mkf', 'kf': 'kf'}
+    assert info.model() is not None and info.model().name == 'xaxis'
+    assert '/diagnostics' in info.topics
+
+
+def test_one_filter_writes_the_live_nodes_topic_names_stamped_like_the_input(tmp_path: Path) -> None:
+    src = _experiment(tmp_path, samples=120)
+    out = tmp_path / 'est'
+    bags.estimate_bag(src, out, model=load_model('xaxis'), filters=['mkf_paper'],
+                      filter_config=FilterConfig(Q=1e-4, R=1e-3))
+    info = bags.bag_info(out)
+    names = {f'/{topics.DEFAULT_ESTIMATOR}/{t}': mt for t, mt in (
+        (topics.EST_STATE, bags.JOINT_STATE), (topics.EST_COVARIANCE, bags.FLOAT64_ARRAY),
+        (topics.EST_ZONE, bags.UINT8), (topics.EST_BACKLASH, bags.FLOAT64),
+        (bags.EST_INNOVATION, bags.JOINT_STATE))}
+    for name, msgtype in names.items():
+        assert info.topics[name].msgtype == msgtype and info.topics[name].count == 120
+    logs = [log for t, _, log, data in bags.iter_raw(out, ['/estimator/state'])]
+    stamps = [bags.stamp_ns_of(bags.deserialize(data, bags.JOINT_STATE))
+              for _, _, _, data in bags.iter_raw(out, ['/estimator/state'])]
+    assert logs == stamps == [BASE + k * T_NS for k in range(120)]
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+@pytest.mark.parametrize(('p', 'dof', 'expected'), [
+    (0.975, 1, 5.0239), (0.025, 1, 0.000982), (0.975, 100, 129.561), (0.025, 100, 74.222),
+    (0.975, 5800, 6012.0),
+])
+def test_chi2_quantiles(p: float, dof: int, expected: float) -> None:
+    assert bags.chi2_quantile(p, dof) == pytest.approx(expected, rel=2e-3)
+
+
+def test_innovation_stats_of_a_consistent_filter_sit_in_their_bands() -> None:
+    rng = np.random.default_rng(0)
+    S = rng.uniform(0.5, 2.0, 20000)
+    nu = rng.standard_normal(20000) * np.sqrt(S)
+    s = bags.innovation_stats(nu, S)
+    assert s['mean_nis_band'][0] < s['mean_nis'] < s['mean_nis_band'][1]
+    assert s['share_in_band'] == pytest.approx(0.95, abs=0.005)
+    assert abs(s['lag1_autocorrelation']) < 0.03
+    bad = bags.innovation_stats(2.0 * nu, S)                 # innovations twice too large
+    assert bad['mean_nis'] > 3.5 and bad['share_in_band'] < 0.8
+
+
+def test_dwell_times_count_the_stays_in_each_zone() -> None:
+    z = np.array([1, 1, 2, 2, 2, 3, 2, 1, 1, 1])
+    d = bags.dwell_times(z, 0.5)
+    assert d['1'] == {'stays': 2, 'mean_s': 1.25, 'max_s': 1.5, 'share': 0.5}
+    assert d['2']['stays'] == 2 and d['2']['mean_s'] == 1.0
+    assert d['3'] == {'stays': 1, 'mean_s': 0.5, 'max_s': 0.5, 'share': 0.1}
+
+
+def test_evaluate_measures_a_known_error_and_confusion(tmp_path: Path) -> None:
+    """An estimate = truth + a fixed offset, with zones shifted: the figures must show it."""
+    src = _experiment(tmp_path, samples=400)
+    tr = bags.read_truth(src)
+    out = tmp_path / 'fake'
+    offset = np.array([0.1, -0.2, 0.3, 0.0])
+    est_zone = tr.zone.copy()
+    est_zone[::4] = 2
+    custom = {bags.META_MODEL: bags.bag_info(src).custom[bags.META_MODEL]}
+    with bags.BagWriter(out, custom_data=custom) as w:
+        for t, mt in (('/e/state', bags.JOINT_STATE), ('/e/zone', bags.UINT8),
+                      ('/e/backlash_output', bags.FLOAT64), ('/e/innovation', bags.JOINT_STATE)):
+            w.add_topic(t, mt)
+        for k, s in enumerate(tr.stamp_ns.tolist()):
+            w.write('/e/state', s, bags.joint_state(s, tr.names, position=tr.x[k] + offset))
+            w.write('/e/zone', s, bags.uint8(int(est_zone[k])))
+            w.write('/e/backlash_output', s, bags.float64(float(tr.v[k]) + 0.05))
+            w.write('/e/innovation', s, bags.joint_state(s, bags.INNOVATION_NAMES, position=[1.0, 1.0]))
+    res = bags.evaluate_bag(out, src, burn_in=100)
+    acc = res['estimators']['e']['accuracy']
+    assert acc['samples'] == 300
+    assert np.allclose(acc['rmse'], np.abs(offset)) and np.allclose(acc['max_abs_error'], np.abs(offset))
+    assert acc['l2_rms'] == pytest.approx(math.sqrt(0.3 ** 2 / 2))
+    assert acc['backlash_output']['rmse'] == pytest.approx(0.05)
+    conf = np.array(acc['zone_confusion'])
+    tz, ez = tr.zone[100:], est_zone[100:]
+    assert conf.sum() == 300 and conf[0, 0] == np.sum((tz == 1) & (ez == 1))
+    assert acc['zone_agreement'] == pytest.approx(np.mean(tz == ez)) and acc['zone_agreement'] < 1.0
+    for z in ('1', '2', '3'):
+        assert np.allclose(acc['rmse_by_zone'][z]['rmse'], np.abs(offset))
+    inn = res['estimators']['e']['innovation']
+    assert inn['mean_nis'] == 1.0 and inn['samples'] == 300
+    assert res['oracle_l2_rms'] > 0
+    assert acc['ratio'] == pytest.approx(acc['l2_rms'] / res['oracle_l2_rms'])
+    without = bags.evaluate_bag(out)                       # no truth: innovations only
+    assert 'accuracy' not in without['estimators']['e'] and without['estimators']['e']['innovation']
+
+
+def test_bags_and_the_offline_commands_never_import_rclpy(tmp_path: Path) -> None:
+    src = _experiment(tmp_path, samples=50)
+    code = (
+        'import sys\n'
+        'from sandwich_estimator import cli\n'
+        f'rc = cli.main(["estimate", {str(src)!r}, "--out", {str(tmp_path / "o")!r}, "--quiet"])\n'
+        f'rc |= cli.main(["evaluate", {str(tmp_path / "o")!r}, "--truth", {str(src)!r}, "--json"])\n'
+        'ros = ("rclpy", "rosidl_runtime_py", "sensor_msgs")\n'
+        'bad = [m for m in sys.modules if m.split(".")[0] in ros]\n'
+        'assert not bad, bad\n'
+        'sys.exit(rc)\n')
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr
