@@ -47,6 +47,7 @@ setup(
             'matplotlib',
             'ruff',
             'mypy',
+            'numba>=0.60',
             *ros_requires,
         ],
         'fast': ['numba>=0.60'],

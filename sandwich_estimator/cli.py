@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from .errors import SandwichError
 
@@ -123,4 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    # Run the imported module's main, so subcommands registered by the optional modules
+    # (which import ``sandwich_estimator.cli``) land in the registry this call reads.
+    from sandwich_estimator.cli import main as _main  # noqa: PLW0406
+    sys.exit(_main())

@@ -13,10 +13,11 @@ The zone index ``i`` is the paper's: 1 up-linear, 2 memory, 3 down-linear.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import yaml

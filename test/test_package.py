@@ -11,7 +11,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-from _colcon import PACKAGE, REPO_ROOT, build_install
+from _colcon import PACKAGE, REPO_ROOT
 
 EXECUTABLES = ('sandwich', 'simulator_node', 'estimator_node', 'replay_node', 'recorder_node')
 MODELS = ('xaxis.yaml', 'paper_sim.yaml')
@@ -64,12 +64,6 @@ def test_pip_install_puts_console_scripts_on_the_environment_bin() -> None:
         exe = bindir / name
         assert exe.is_file(), f'{exe} missing'
         assert os.access(exe, os.X_OK), f'{exe} not executable'
-
-
-@pytest.fixture(scope='session')
-def colcon_prefix(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Install prefix of a ``colcon build`` of a copy of this repository (built once)."""
-    return build_install(tmp_path_factory.mktemp('colcon'))
 
 
 def test_colcon_build_installs_the_ament_layout(
