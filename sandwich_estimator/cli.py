@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 
@@ -57,6 +58,8 @@ def _compare_args(p: argparse.ArgumentParser) -> None:
     p.add_argument('--burn-in', type=int, default=200, help='samples dropped from the RMSE (200)')
     p.add_argument('--filters', default=None,
                    help='comma-separated estimators (default: all); the oracle is always added')
+    p.add_argument('--smooth', action='store_true',
+                   help='also the fixed-interval (RTS) smoothers, as smooth_<filter>')
     p.add_argument('--json', action='store_true', help='print a JSON object instead of a table')
 
 
@@ -69,7 +72,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     samples = args.samples or (2000 if model.name == 'paper_sim' else 3000)
     filters = args.filters.split(',') if args.filters else None
     result = compare(model, estimators=filters, excitation=args.excitation, Q=args.q, R=args.r,
-                     seeds=args.seeds, samples=samples, burn_in=args.burn_in)
+                     seeds=args.seeds, samples=samples, burn_in=args.burn_in,
+                     smooth=args.smooth)
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
     else:
@@ -78,6 +82,66 @@ def cmd_compare(args: argparse.Namespace) -> int:
               f'{result.samples} samples, burn-in {result.burn_in}')
         print(result.table())
         print('ratio: RMS over the L2 states divided by the oracle\'s (told the true zones).')
+    return 0
+
+
+#: the rows of DESIGN §2 (model, Q, R, samples) and two further models of other orders
+REPORT_ROWS: tuple[tuple[str, float, float, int], ...] = (
+    ('paper_sim', 5e-3, 2e-4, 2000), ('paper_sim', 1e-4, 1e-4, 2000),
+    ('paper_sim', 1e-6, 1e-4, 2000), ('xaxis', 1e-3, 1e-2, 3000),
+    ('xaxis', 1e-4, 1e-3, 3000), ('xaxis', 1e-6, 1e-4, 3000),
+    ('motor1_load3', 1e-4, 1e-3, 3000), ('motor3_load2', 1e-5, 1e-3, 3000),
+)
+
+
+def _report_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--seeds', type=_seeds, default=list(range(5)), help='seeds (default 0-4)')
+    p.add_argument('--burn-in', type=int, default=200, help='samples dropped (default 200)')
+    p.add_argument('--filters', default=None, help='comma-separated estimators (default all)')
+    p.add_argument('--no-smooth', action='store_true', help='leave out the smoothers')
+    p.add_argument('--json', action='store_true', help='print JSON instead of markdown')
+
+
+@command('report', 'Every estimator on every DESIGN §2 row and two further models: a markdown '
+         'table of L2 ratios to the oracle, zone agreement and time per step', _report_args)
+def cmd_report(args: argparse.Namespace) -> int:
+    from .evaluation import compare, l2_rms
+    from .model import load_model
+
+    filters = args.filters.split(',') if args.filters else None
+    results = []
+    for name, q, r, samples in REPORT_ROWS:
+        print(f'... {name} Q={q:g} R={r:g}', file=sys.stderr, flush=True)
+        results.append(compare(load_model(name), estimators=filters, Q=q, R=r, seeds=args.seeds,
+                               samples=samples, burn_in=args.burn_in, smooth=not args.no_smooth))
+    if args.json:
+        print(json.dumps([c.to_json() for c in results], indent=2))
+        return 0
+    names = list(results[0].rmse)
+    print('| row | ' + ' | '.join(names) + ' |')
+    print('|---|' + '---|' * len(names))
+    for c in results:
+        row = f'{c.model} Q={c.Q:g} R={c.R:g}' if isinstance(c.Q, float) else c.model
+        best = min((c.ratio(n) for n in names if n not in ('oracle', 'pf')
+                    and not n.startswith('smooth_')), default=math.nan)
+        cells = []
+        for n in names:
+            text = f'{c.ratio(n):.3f}'
+            cells.append(f'**{text}**' if c.ratio(n) == best else text)
+        print(f'| {row} | ' + ' | '.join(cells) + ' |')
+    print()
+    print('| zone agreement | ' + ' | '.join(names) + ' |')
+    print('|---|' + '---|' * len(names))
+    for c in results:
+        cells = ['-' if c.zone_agreement.get(n) is None else f'{c.zone_agreement[n]:.1%}'
+                 for n in names]
+        print(f'| {c.model} Q={c.Q:g} | ' + ' | '.join(cells) + ' |')
+    print()
+    c = results[4]
+    print(f'time per step on {c.model} (µs, whole-sequence run, this machine): '
+          + ', '.join(f'{n} {c.us_per_step[n]:.3g}' for n in names))
+    print(f'L2 RMS of the oracle per row: '
+          + ', '.join(f'{c.model} {l2_rms(c.rmse["oracle"], c.n1):.4g}' for c in results))
     return 0
 
 

@@ -29,7 +29,7 @@ ZONE_MEMORY = 2
 ZONE_DOWN = 3
 ZONES = (ZONE_UP, ZONE_MEMORY, ZONE_DOWN)
 
-BUILTIN_MODELS = ('xaxis', 'paper_sim')
+BUILTIN_MODELS = ('xaxis', 'paper_sim', 'motor1_load3', 'motor3_load2')
 EXCITATIONS = ('square_sine', 'sine')
 
 

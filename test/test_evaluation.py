@@ -46,7 +46,15 @@ def test_compare_is_deterministic_and_matches_a_hand_computation() -> None:
           'samples': 400, 'burn_in': 50}
     a = compare(m, **kw)
     b = compare(m, **kw)
-    assert a.to_json() == b.to_json()
+
+    def figures(c: object) -> dict:
+        # the accuracy figures; wall-clock time per step is not reproducible
+        out = c.to_json()  # type: ignore[attr-defined]
+        for entry in out['estimators'].values():
+            assert entry.pop('us_per_step') > 0
+        return out
+
+    assert figures(a) == figures(b)
     assert list(a.rmse) == ['mkf', 'mkf_paper', 'kf', 'oracle']
     # the figure of merit written out: pooled RMSE per state after the burn-in
     model = m.with_noise(Q=1e-4, R=1e-3)

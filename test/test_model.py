@@ -362,7 +362,7 @@ def test_not_yaml_and_not_a_mapping(tmp_path) -> None:
 def test_unknown_builtin_name() -> None:
     with pytest.raises(ModelError, match=re.escape(
             'nosuch_model: no such model file or built-in model '
-            '(built-in models: xaxis, paper_sim)')):
+            '(built-in models: xaxis, paper_sim, motor1_load3, motor3_load2)')):
         load_model('nosuch_model')
 
 
@@ -392,7 +392,7 @@ EXPECTED_BUILTINS = {
 }
 
 
-@pytest.mark.parametrize('name', BUILTIN_MODELS)
+@pytest.mark.parametrize('name', sorted(EXPECTED_BUILTINS))
 def test_builtin_models_match_design(name: str) -> None:
     m = load_model(name)
     want = EXPECTED_BUILTINS[name]
@@ -439,3 +439,13 @@ def test_with_noise_and_replace_validate() -> None:
         m.with_noise(Q=-1.0)
     with pytest.raises(ModelError, match=r'L2\.B: expected shape \(2,\), found \(3,\)'):
         m.replace(B22=np.ones(3))
+
+
+@pytest.mark.parametrize('name', BUILTIN_MODELS)
+def test_every_builtin_model_loads_and_round_trips(name: str) -> None:
+    m = load_model(name)
+    assert m.name == name
+    again = model_from_dict(m.to_dict())
+    for key in ('A11', 'B11', 'C1', 'A22', 'B22', 'C2', 'Q', 'P0', 'x0'):
+        np.testing.assert_array_equal(getattr(again, key), getattr(m, key))
+    assert again.backlash == m.backlash
