@@ -4,13 +4,19 @@ What lives here, each a plain function the command line (:mod:`.cli_bags`) only 
 
 - messages: the DESIGN §5 types built and parsed with the rosbags Jazzy typestore;
 - reading: ``joint_states`` into numpy arrays (the joint picked by name, malformed
-  messages counted with a reason), the ``truth/*`` topics, an estimator's topics;
+  messages counted with a reason), streamed in blocks by :class:`JointStream` (MCAP
+  chunks read directly where their indexes vouch for every message, the CDR parsed in
+  bulk by :mod:`.cdr`, anything else through rosbags); the ``truth/*`` topics, an
+  estimator's topics;
 - writing: :class:`BagWriter`, a rosbag2 directory (storage ``mcap``, zstd-compressed
   chunks, metadata version 9 as Jazzy writes it) built in a temporary sibling directory
-  and renamed into place only when complete;
+  and renamed into place only when complete; message by message, or (``bulk``) whole
+  chunks of pre-built records (:class:`_BulkMcap`);
 - experiments: the shipped bags (:data:`SCENARIOS`), made from :func:`plant.simulate`;
 - offline estimation: :func:`estimate_bag` feeds every ``joint_states`` sample to
-  :meth:`pipeline.EstimationPipeline.process` as the live estimator node does;
+  :meth:`pipeline.EstimationPipeline.process` as the live estimator node does (a block
+  at a time, :meth:`~pipeline.EstimationPipeline.process_many`: the same outputs), and
+  writes the estimates as rows of MCAP records with the per-message serialisers' bytes;
 - evaluation: accuracy against truth and innovation statistics (:func:`evaluate_bag`).
 
 Innovation topic.  Besides DESIGN §5's ``~/state``, ``~/covariance``, ``~/zone`` and
@@ -24,14 +30,17 @@ same sample by their log time: equal in bags written here, nearest in recorded l
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
 import statistics
 import struct
+import sys
 import tempfile
-from collections import Counter
+import zlib
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -41,11 +50,11 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import topics
+from . import cdr, fast, topics
 from .errors import BagError, SandwichError
 from .filters import FilterConfig, make_estimator
 from .model import ZONES, SandwichModel, excitation_input, load_model, model_from_dict
-from .pipeline import EstimationPipeline, PipelineConfig
+from .pipeline import Batch, Counters, EstimationPipeline, PipelineConfig
 from .plant import simulate
 
 if TYPE_CHECKING:
@@ -357,45 +366,380 @@ def read_joint_states(path: str | Path, *, joint: str | None = None,
     """
     path = Path(path)
     info = bag_info(path)
-    name = find_joint_states_topic(info, topic)
-    joint = joint or topics.DEFAULT_JOINT
-    stamps: list[int] = []
-    us: list[float] = []
-    vels: list[float] = []
-    logs: list[int] = []
-    malformed: Counter[str] = Counter()
-    names_seen: set[str] = set()
-    total = 0
-    for _, msgtype, log_ns, data in iter_raw(path, [name]):
-        total += 1
+    reader = JointStream(path, info, find_joint_states_topic(info, topic), joint)
+    try:
+        parts = list(reader.blocks())
+    except _FastReadUnsupported:
+        reader.fast = False
+        parts = list(reader.blocks())
+    reader.finish()
+
+    def cat(attr: str, dtype: Any) -> np.ndarray:
+        return np.concatenate([getattr(b, attr) for b in parts]).astype(dtype, copy=False)
+    return JointSamples(reader.topic, reader.joint, cat('stamp_ns', np.int64), cat('u', float),
+                        cat('velocity', float), cat('log_ns', np.int64), reader.messages,
+                        dict(reader.malformed))
+
+
+class JointBlock(NamedTuple):
+    """Consecutive usable samples of a joint_states topic, in bag order."""
+
+    stamp_ns: np.ndarray    #: (n,) int64 header stamps
+    u: np.ndarray           #: (n,) effort [V]
+    velocity: np.ndarray    #: (n,) velocity [m/s]
+    log_ns: np.ndarray      #: (n,) int64 bag log times
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+@dataclass
+class JointStats:
+    """What the reading of a joint_states topic found (no samples kept)."""
+
+    topic: str
+    joint: str
+    samples: int = 0
+    messages: int = 0
+    malformed: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return self.samples
+
+
+class _FastReadUnsupported(Exception):  # noqa: N818 - a signal, not an error
+    """The fast MCAP reader cannot vouch for this bag; the rosbags reader takes it."""
+
+
+#: messages per block when reading through rosbags (the fast reader gives one per chunk)
+READ_BLOCK = 10_000
+
+
+def _joint_fallback(joint: str) -> cdr.Fallback:
+    """One payload through the typestore and :func:`joint_sample`: the reference reading."""
+    def read(data: bytes) -> tuple[str | None, int, float, float, Sequence[str] | None]:
+        msg = deserialize(data, JOINT_STATE)
+        r = joint_sample(msg, joint)
         try:
-            msg = deserialize(data, msgtype)
-        except Exception:  # noqa: BLE001 - any decoding failure is one malformed message
-            malformed['malformed'] += 1
-            continue
-        reading = joint_sample(msg, joint)
-        if reading.reason is not None:
-            malformed[reading.reason] += 1
-            if reading.reason == 'other_joint' and len(names_seen) < 20:
-                names_seen.update(str(n) for n in msg.name)
-            continue
-        stamps.append(reading.stamp_ns)
-        us.append(reading.u)
-        vels.append(reading.velocity)
+            names = [str(n) for n in msg.name]
+        except (AttributeError, TypeError):
+            names = None
+        return r.reason, r.stamp_ns, r.u, r.velocity, names
+    return read
+
+
+class JointStream:
+    """The usable samples of ``joint`` on a joint_states topic, streamed block by block.
+
+    :meth:`blocks` yields :class:`JointBlock` in the bag's log-time order (the rosbags
+    reader's, ties in file order), counting the messages that are not samples by reason
+    as :func:`read_joint_states` does (it is built on this); :meth:`finish` raises its
+    errors for a topic without usable samples.  Payloads are read in bulk
+    (:class:`cdr.JointStateParser`); with ``fast`` (default) the MCAP chunks are read
+    directly (:func:`_mcap_payloads`) where their indexes vouch for every message, else
+    through rosbags.  Memory is one block's.
+    """
+
+    def __init__(self, path: Path, info: BagInfo, topic: str, joint: str | None = None, *,
+                 fast: bool = True) -> None:
+        self.path = path
+        self.info = info
+        self.topic = topic
+        self.joint = joint or topics.DEFAULT_JOINT
+        self.fast = fast
+        self.stats = JointStats(self.topic, self.joint)
+        self.names_seen: set[str] = set()
+        self.malformed: Counter[str] = Counter()
+        self.parser = cdr.JointStateParser(self.joint, _joint_fallback(self.joint))
+        self.used_fast = False
+
+    @property
+    def messages(self) -> int:
+        return self.stats.messages
+
+    @property
+    def samples(self) -> int:
+        return self.stats.samples
+
+    def _reset(self) -> None:
+        self.stats = JointStats(self.topic, self.joint)
+        self.names_seen = set()
+        self.malformed = Counter()
+
+    def blocks(self) -> Iterator[JointBlock]:
+        """The blocks of samples; the fast reader's refusal mid-way raises
+        :class:`_FastReadUnsupported` (callers start again with ``fast=False``)."""
+        self._reset()
+        if self.fast:
+            try:
+                source = _mcap_payloads(self.path, self.topic)
+                first = next(source, None)
+            except _FastReadUnsupported:
+                source, first = None, None
+            if source is not None:
+                self.used_fast = True
+                if first is not None:
+                    yield self._parse(*first)
+                    for item in source:
+                        yield self._parse(*item)
+                return
+        self.used_fast = False
+        for item in _rosbags_payloads(self.path, self.topic):
+            yield self._parse(*item)
+
+    def _parse(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+               logs: np.ndarray) -> JointBlock:
+        res = self.parser.parse(buf, starts, lengths)
+        n = int(starts.shape[0])
+        self.stats.messages += n
+        counts = np.bincount(res.reason, minlength=len(cdr.REASONS)).tolist()
+        for code, count in enumerate(counts):
+            if code and count:
+                self.malformed[cdr.REASONS[code]] += count   # type: ignore[index]
+        for _, names in res.other_names:
+            if len(self.names_seen) < 20:
+                self.names_seen.update(names)
+        ok = res.reason == 0
+        self.stats.samples += int(np.count_nonzero(ok))
+        self.stats.malformed = dict(self.malformed)
+        return JointBlock(res.stamp_ns[ok], res.u[ok], res.velocity[ok],
+                          logs[ok].astype(np.int64, copy=False))
+
+    def finish(self) -> JointStats:
+        """The counts; BagError if no message was a usable sample."""
+        if not self.stats.samples:
+            path, name, total, malformed = self.path, self.topic, self.stats.messages, self.malformed
+            if total == 0:
+                msg = f'{path}: topic {name} has no messages'
+            elif malformed.get('other_joint') and set(malformed) <= {'other_joint', 'malformed'}:
+                found = ', '.join(sorted(self.names_seen)) or 'none'
+                msg = (f"{path}: no {name} message has joint '{self.joint}' (joints found: "
+                       f'{found}); choose one with --joint')
+            else:
+                why = ', '.join(f'{k} {v}' for k, v in sorted(malformed.items()))
+                msg = f'{path}: none of the {total} messages on {name} is usable ({why})'
+            raise BagError(msg)
+        return self.stats
+
+
+def _rosbags_payloads(path: Path, topic: str, block: int = READ_BLOCK
+                      ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(buf, starts, lengths, log_ns)`` per block of messages, read by rosbags."""
+    datas: list[bytes] = []
+    logs: list[int] = []
+
+    def pack() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        lengths = np.fromiter((len(d) for d in datas), dtype=np.int64, count=len(datas))
+        starts = np.zeros(len(datas), dtype=np.int64)
+        np.cumsum(lengths[:-1], out=starts[1:])
+        buf = cdr.as_uint8(b''.join(datas))
+        return buf, starts, lengths, np.array(logs, dtype=np.int64)
+
+    for _, _, log_ns, data in iter_raw(path, [topic]):
+        datas.append(data)
         logs.append(log_ns)
-    if not stamps:
-        if total == 0:
-            msg = f'{path}: topic {name} has no messages'
-        elif malformed.get('other_joint') and set(malformed) <= {'other_joint', 'malformed'}:
-            found = ', '.join(sorted(names_seen)) or 'none'
-            msg = (f"{path}: no {name} message has joint '{joint}' (joints found: {found}); "
-                   'choose one with --joint')
-        else:
-            why = ', '.join(f'{k} {v}' for k, v in sorted(malformed.items()))
-            msg = f'{path}: none of the {total} messages on {name} is usable ({why})'
-        raise BagError(msg)
-    return JointSamples(name, joint, np.array(stamps, dtype=np.int64), np.array(us),
-                        np.array(vels), np.array(logs, dtype=np.int64), total, dict(malformed))
+        if len(datas) >= block:
+            yield pack()
+            datas, logs = [], []
+    if datas:
+        yield pack()
+
+
+# --------------------------------------------------------------------------- fast MCAP reading
+
+
+def _decompress(data: bytes, compression: str, size: int) -> bytes:
+    if compression == '':
+        return data
+    if compression == 'zstd':
+        try:
+            import zstandard
+        except ImportError:  # pragma: no cover - rosbags brings backports.zstd
+            if sys.version_info >= (3, 14):
+                from compression import zstd  # type: ignore[import-not-found]
+            else:
+                from backports import zstd  # type: ignore[import-not-found,no-redef]
+            return bytes(zstd.decompress(data))
+        return bytes(zstandard.ZstdDecompressor().decompress(data, max_output_size=size))
+    if compression == 'lz4':
+        from lz4.frame import decompress  # type: ignore[import-untyped]
+        return bytes(decompress(data))
+    raise _FastReadUnsupported(compression)
+
+
+def _storages(reader: Any) -> list[Any]:
+    """The MCAP storages of a rosbags reader, in the order rosbags reads them."""
+    from rosbags.rosbag2.reader import DirectoryReader
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    storage = reader.storage
+    if isinstance(storage, McapReader):
+        return [storage]
+    if isinstance(storage, DirectoryReader):
+        if storage.metadata.compression_mode == 'message':
+            raise _FastReadUnsupported('message compression')
+        if not all(isinstance(s, McapReader) for s in storage.storages):
+            raise _FastReadUnsupported('not mcap')
+        return list(storage.storages)
+    raise _FastReadUnsupported('storage')
+
+
+def _channel_ids(reader: Any, storage: Any, topic: str) -> set[int]:
+    """Channel ids in ``storage`` whose messages rosbags gives for ``topic`` (its own matching)."""
+    wanted = [c for c in reader.connections if c.topic == topic]
+    ids = set()
+    for x in storage.connections:
+        for y in wanted:
+            if (y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext
+                    and (not x.digest or not y.digest or y.digest == x.digest)):
+                if x.msgtype != JOINT_STATE:
+                    raise _FastReadUnsupported('type')
+                ids.add(int(x.id))
+                break
+    return ids
+
+
+def _u64(raw: np.ndarray, at: np.ndarray) -> np.ndarray:
+    return cdr.gather(raw, at, 8).copy().view('<u8').reshape(-1)
+
+
+def _mcap_payloads(path: Path, topic: str
+                   ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(chunk, starts, lengths, log_ns)`` of ``topic``'s messages per MCAP chunk, in the
+    order the rosbags reader gives them, read from the chunks and their message indexes.
+
+    rosbags' own index of the bag (its reader's summary, channel matching and chunk
+    selection) picks the chunks; the message index records after each chunk give the
+    records' offsets.  Those are checked to cover the whole chunk (every record indexed is
+    a message of its channel; whatever lies between is a record that is not a message, or
+    a message of another topic), so no message of the topic can be missed.  Anything
+    else — overlapping chunks, a chunk without indexes, a bad checksum — raises
+    :class:`_FastReadUnsupported` (before or while reading; no payload is given twice).
+    """
+    from rosbags.rosbag2 import Reader
+
+    try:
+        reader_cm = Reader(path)
+        reader = reader_cm.__enter__()
+    except _reader_errors() as err:
+        raise _FastReadUnsupported(str(err)) from err
+    try:
+        plan = []
+        for storage in _storages(reader):
+            ids = _channel_ids(reader, storage, topic)
+            if not ids:
+                continue
+            if not storage.chunks:
+                raise _FastReadUnsupported('unindexed mcap')
+            chunks = [c for c in storage.chunks if any(c.channel_count.get(i, 0) for i in ids)]
+            chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+            for a, b in zip(chunks, chunks[1:]):
+                if not (a.message_end_time < b.message_start_time or (
+                        a.message_end_time == b.message_start_time
+                        and a.chunk_start_offset < b.chunk_start_offset)):
+                    raise _FastReadUnsupported('overlapping chunks')
+            plan.append((Path(storage.path), ids, chunks))
+        for file, ids, chunks in plan:
+            with open(file, 'rb') as f:
+                for chunk in chunks:
+                    yield _chunk_payloads(f, chunk, ids)
+    except _FastReadUnsupported:
+        raise
+    except (*_reader_errors(), zlib.error) as err:
+        raise _FastReadUnsupported(str(err)) from err
+    finally:
+        with contextlib.suppress(Exception):
+            reader_cm.__exit__(None, None, None)
+
+
+def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One chunk's messages of channels ``ids``, as :func:`_mcap_payloads` gives them."""
+    f.seek(chunk.chunk_start_offset)
+    head = f.read(9 + 28)
+    if len(head) != 37:
+        raise _FastReadUnsupported('truncated chunk')
+    op, _length, start, end, usize, crc = struct.unpack('<BQQQQI', head)
+    (clen,) = struct.unpack('<I', f.read(4))
+    compression = f.read(clen).decode('utf-8', 'replace')
+    (csize,) = struct.unpack('<Q', f.read(8))
+    if (op != 0x06 or compression != chunk.compression or csize != chunk.compressed_size
+            or usize != chunk.uncompressed_size):
+        raise _FastReadUnsupported('chunk record disagrees with its index')
+    data = f.read(csize)
+    if len(data) != csize:
+        raise _FastReadUnsupported('truncated chunk')
+    try:
+        plain = _decompress(data, compression, usize)
+    except _FastReadUnsupported:
+        raise
+    except Exception as err:  # noqa: BLE001 - whatever the decompressor raises
+        raise _FastReadUnsupported(str(err)) from err
+    if len(plain) != usize or (crc and zlib.crc32(plain) != crc):
+        raise _FastReadUnsupported('chunk size or checksum')
+    raw = cdr.as_uint8(plain)
+    # the message index records of every channel in this chunk
+    f.seek(chunk.chunk_start_offset + chunk.chunk_length)
+    region = f.read(chunk.message_index_length)
+    base = chunk.chunk_start_offset + chunk.chunk_length
+    offs: list[np.ndarray] = []
+    owners: list[np.ndarray] = []
+    lens: list[np.ndarray] = []
+    for cid, at in chunk.message_index_offsets.items():
+        p = at - base
+        if p < 0 or p + 15 > len(region):
+            raise _FastReadUnsupported('message index outside its region')
+        rop, rlen, rcid, nbytes = struct.unpack_from('<BQHI', region, p)
+        if rop != 0x07 or rcid != cid or nbytes % 16 or 15 + nbytes > 9 + rlen or \
+                p + 15 + nbytes > len(region):
+            raise _FastReadUnsupported('bad message index')
+        pairs = np.frombuffer(region, dtype='<u8', count=nbytes // 8, offset=p + 15).reshape(-1, 2)
+        o = np.sort(pairs[:, 1].astype(np.int64))
+        if o.size == 0:
+            continue
+        if o[0] < 0 or o[-1] + cdr.MESSAGE_HEADER > usize:
+            raise _FastReadUnsupported('message index offsets')
+        # per channel the records are usually evenly spaced: strided views, no gathering
+        if not np.all(raw[o] == cdr.OP_MESSAGE):
+            raise _FastReadUnsupported('indexed record is not a message')
+        if np.any(cdr.gather(raw, o + 9, 2).copy().view('<u2').reshape(-1) != cid):
+            raise _FastReadUnsupported('indexed message of another channel')
+        offs.append(o)
+        owners.append(np.full(o.size, cid, dtype=np.int64))
+        lens.append(_u64(raw, o + 1).astype(np.int64))
+    if not offs:
+        raise _FastReadUnsupported('no message index')
+    off = np.concatenate(offs)
+    owner = np.concatenate(owners)
+    rlen = np.concatenate(lens)
+    order = np.argsort(off, kind='stable')
+    off, owner, rlen = off[order], owner[order], rlen[order]
+    if np.any(off[1:] == off[:-1]) or np.any(rlen < 22):
+        raise _FastReadUnsupported('message index offsets')
+    ends = off + 9 + rlen
+    if ends[-1] > usize or np.any(ends[:-1] > off[1:]):
+        raise _FastReadUnsupported('overlapping records')
+    gaps = [(0, int(off[0]))] + [(int(ends[i]), int(off[i + 1]))
+                                 for i in np.flatnonzero(ends[:-1] != off[1:]).tolist()]
+    gaps.append((int(ends[-1]), usize))
+    for a, b in gaps:                         # what the indexes leave out: no message of ours
+        while a < b:
+            if a + 9 > b:
+                raise _FastReadUnsupported('bad record')
+            rop, rl = struct.unpack_from('<BQ', plain, a)
+            if rop == cdr.OP_MESSAGE and (rl < 2 or struct.unpack_from('<H', plain, a + 9)[0] in ids):
+                raise _FastReadUnsupported('message missing from the index')
+            a += 9 + rl
+        if a != b:
+            raise _FastReadUnsupported('records do not tile the chunk')
+    mine = np.isin(owner, np.fromiter(ids, dtype=np.int64))
+    off, rlen = off[mine], rlen[mine]
+    logs = _u64(raw, off + 15).astype(np.int64) if off.size else np.zeros(0, dtype=np.int64)
+    keep = (logs >= start) & (logs <= end)    # as rosbags: [message_start_time, end + 1)
+    off, rlen, logs = off[keep], rlen[keep], logs[keep]
+    order = np.argsort(logs, kind='stable')   # by log time, ties in file order
+    off, rlen, logs = off[order], rlen[order], logs[order]
+    return raw, off + cdr.MESSAGE_HEADER, rlen - 22, logs
 
 
 def _attach(log_ns: np.ndarray, ref_log: np.ndarray) -> np.ndarray:
@@ -587,6 +931,17 @@ def _is_bag_dir(path: Path) -> bool:
     return path.is_dir() and ((path / 'metadata.yaml').is_file() or not any(path.iterdir()))
 
 
+def check_output(path: Path, overwrite: bool) -> None:
+    """BagError unless a bag may be written to ``path`` (new, or a bag to replace)."""
+    if path.exists() or path.is_symlink():
+        if not overwrite:
+            msg = f'{path}: already exists (remove it or choose another output)'
+            raise BagError(msg)
+        if not _is_bag_dir(path):
+            msg = f'{path}: exists and is not a bag directory; not replacing it'
+            raise BagError(msg)
+
+
 class BagWriter:
     """A rosbag2 directory (MCAP, metadata v9) written atomically.
 
@@ -596,10 +951,11 @@ class BagWriter:
     """
 
     def __init__(self, path: str | Path, *, overwrite: bool = False, compress: bool = True,
-                 custom_data: Mapping[str, str] | None = None) -> None:
+                 custom_data: Mapping[str, str] | None = None, bulk: bool = False) -> None:
         self.path = Path(path)
         self.overwrite = overwrite
         self.compress = compress
+        self.bulk = bulk            # the bulk MCAP storage (write_chunk; see _BulkMcap)
         self.custom_data = dict(custom_data or {})
         self._tmp: Path | None = None
         self._writer: Writer | None = None
@@ -615,20 +971,15 @@ class BagWriter:
             StoragePlugin,
         )
 
-        if self.path.exists() or self.path.is_symlink():
-            if not self.overwrite:
-                msg = f'{self.path}: already exists (remove it or choose another output)'
-                raise BagError(msg)
-            if not _is_bag_dir(self.path):
-                msg = f'{self.path}: exists and is not a bag directory; not replacing it'
-                raise BagError(msg)
+        check_output(self.path, self.overwrite)
         parent = self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
             self._tmp = Path(tempfile.mkdtemp(prefix=f'.{self.path.name}.', suffix='.partial',
                                               dir=parent))
-            writer = Writer(self._tmp / self.path.name, version=BAG_VERSION,
-                            storage_plugin=StoragePlugin.MCAP)
+            cls = _bulk_writer_class() if self.bulk else Writer
+            writer = cls(self._tmp / self.path.name, version=BAG_VERSION,
+                         storage_plugin=StoragePlugin.MCAP)
             if self.compress:
                 writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
             for key, value in self.custom_data.items():
@@ -661,6 +1012,15 @@ class BagWriter:
         assert self._writer is not None, 'BagWriter not open'
         self._writer.write(self._conns[topic], int(log_ns), data)
         self.counts[topic] += 1
+
+    def write_chunk(self, data: bytes, index: Mapping[str, tuple[np.ndarray, np.ndarray]]
+                    ) -> None:
+        """A whole MCAP chunk of message records (``bulk`` writers only): ``index`` gives per
+        topic the records' log times and offsets in ``data``."""
+        assert self._writer is not None and self.bulk, 'BagWriter not open in bulk mode'
+        for topic, (logs, _) in index.items():
+            self.counts[topic] += int(logs.size)
+        self._writer.write_chunk(data, {self._conns[t].id: v for t, v in index.items()})
 
     def close(self) -> Path:
         """Finish the bag and move it into place; returns its path."""
@@ -697,6 +1057,311 @@ class BagWriter:
         if self._tmp is not None:
             shutil.rmtree(self._tmp, ignore_errors=True)
             self._tmp = None
+
+
+# --------------------------------------------------------------------------- bulk MCAP writing
+
+#: uncompressed bytes per MCAP chunk (rosbags' writer closes its chunks past 1 MiB too)
+CHUNK_BYTES = 1 << 20
+
+#: zstd level of the bulk writer's chunks (1: ≈ 1.6× faster than the default 3, 15 % larger)
+ZSTD_LEVEL = 1
+
+
+def _zstd_compressor(level: int) -> Callable[[bytes], bytes]:
+    try:
+        import zstandard
+    except ImportError:  # pragma: no cover - rosbags brings backports.zstd
+        if sys.version_info >= (3, 14):
+            from compression import zstd  # type: ignore[import-not-found]
+        else:
+            from backports import zstd  # type: ignore[import-not-found,no-redef]
+        return lambda data: bytes(zstd.compress(data, level=level))
+    c = zstandard.ZstdCompressor(level=level)
+    return c.compress
+
+
+def _rec(op: int, body: bytes) -> bytes:
+    return struct.pack('<BQ', op, len(body)) + body
+
+
+def _str(text: str) -> bytes:
+    data = text.encode()
+    return struct.pack('<I', len(data)) + data
+
+
+class _BulkMcap:
+    """An MCAP storage for rosbags' ``Writer`` (its storage protocol) that takes whole chunks.
+
+    The file has the layout rosbags' own MCAP writer gives (profile ``ros2``, zstd chunks
+    with message indexes, the ``rosbag2`` metadata record, a summary with schemas,
+    channels, chunk indexes, metadata index and statistics, summary offsets), except that
+    schemas and channels precede the chunks instead of opening the first one.  Chunks come
+    from :meth:`write_chunk` as finished records (built in bulk, :class:`_ChunkStream`) or
+    from :meth:`write` one message at a time; a worker thread compresses and writes them
+    in order (compression releases the GIL), at most two waiting.
+    """
+
+    def __init__(self, path: Path, compression: Any) -> None:
+        from importlib.metadata import version
+
+        from rosbags.rosbag2.enums import CompressionMode
+
+        self.path = path / f'{path.name}.mcap'
+        self.bio = self.path.open('xb')
+        self.bio.write(b'\x89MCAP0\r\n')
+        self.bio.write(_rec(0x01, _str('ros2') + _str(f'rosbags-{version("rosbags")}')))
+        self.compression = 'zstd' if compression == CompressionMode.STORAGE else ''
+        self._compress: Callable[[bytes], bytes] = (
+            _zstd_compressor(ZSTD_LEVEL) if self.compression else (lambda b: b))
+        self.schemas: list[tuple[int, str, bytes]] = []     # (id, name, record)
+        self.channels: list[tuple[int, bytes]] = []        # (id, record)
+        self.chunk_indexes: list[bytes] = []
+        self.start = 2 ** 63 - 1
+        self.end = 0
+        self.channel_stats: dict[int, int] = {}
+        self._pending: list[tuple[int, int, bytes]] = []   # per-message writes: (cid, log, record)
+        self._pending_size = 0
+        self._pool: Any = None
+        self._futures: deque[Any] = deque()
+
+    # the storage protocol ---------------------------------------------------------------
+    def add_msgtype(self, connection: Connection) -> None:
+        from rosbags.interfaces import MessageDefinitionFormat
+
+        self._wait()                      # the worker writes to the file too
+        sid = len(self.schemas) + 1
+        fmt = 'ros2msg' if connection.msgdef.format == MessageDefinitionFormat.MSG else 'ros2idl'
+        rec = _rec(0x03, struct.pack('<H', sid) + _str(connection.msgtype) + _str(fmt)
+                   + _str(connection.msgdef.data))
+        self.schemas.append((sid, connection.msgtype, rec))
+        self.bio.write(rec)
+
+    def add_connection(self, connection: Connection, offered_qos_profiles: str) -> None:
+        self._wait()
+        meta = _str('offered_qos_profiles') + _str(offered_qos_profiles)
+        sid = next(i for i, name, _ in self.schemas if name == connection.msgtype)
+        rec = _rec(0x04, struct.pack('<HH', connection.id, sid) + _str(connection.topic)
+                   + _str(connection.ext.serialization_format)  # type: ignore[union-attr]
+                   + struct.pack('<I', len(meta)) + meta)
+        self.channels.append((connection.id, rec))
+        self.channel_stats[connection.id] = 0
+        self.bio.write(rec)
+
+    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
+        rec = cdr.message_record(connection.id, int(timestamp), bytes(data))
+        self._pending.append((connection.id, int(timestamp), rec))
+        self._pending_size += len(rec)
+        if self._pending_size > CHUNK_BYTES:
+            self._flush_pending()
+
+    def _flush_pending(self) -> None:
+        if not self._pending:
+            return
+        pending, self._pending, self._pending_size = self._pending, [], 0
+        index: dict[int, tuple[list[int], list[int]]] = {}
+        pos = 0
+        for cid, log, rec in pending:
+            logs, offs = index.setdefault(cid, ([], []))
+            logs.append(log)
+            offs.append(pos)
+            pos += len(rec)
+        self.write_chunk(b''.join(r for _, _, r in pending),
+                         {cid: (np.array(lg, dtype=np.int64), np.array(of, dtype=np.int64))
+                          for cid, (lg, of) in index.items()})
+
+    def write_chunk(self, data: bytes, index: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None:
+        """A chunk of message records; ``index``: channel → (log times, record offsets)."""
+        if not data:
+            return
+        start, end = self.start, self.end
+        c_start, c_end = 2 ** 63 - 1, 0
+        entries = []
+        for cid in sorted(index):
+            logs, offs = index[cid]
+            if not logs.size:
+                continue
+            c_start = min(c_start, int(logs.min()))
+            c_end = max(c_end, int(logs.max()))
+            self.channel_stats[cid] += int(logs.size)
+            pairs = np.empty((logs.size, 2), dtype='<u8')
+            pairs[:, 0] = logs
+            pairs[:, 1] = offs
+            entries.append((cid, pairs.tobytes()))
+        self.start, self.end = min(start, c_start), max(end, c_end)
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='mcap-chunks')
+        while len(self._futures) >= 2:
+            self._futures.popleft().result()
+        self._futures.append(self._pool.submit(self._emit, data, entries, c_start, c_end))
+
+    def _emit(self, data: bytes, entries: list[tuple[int, bytes]], start: int, end: int) -> None:
+        """Compress and write one chunk with its message indexes (the worker thread)."""
+        packed = self._compress(data)
+        body = (struct.pack('<QQQI', start, end, len(data), 0) + _str(self.compression)
+                + struct.pack('<Q', len(packed)))
+        bio = self.bio
+        chunk_start = bio.tell()
+        bio.write(struct.pack('<BQ', 0x06, len(body) + len(packed)))
+        bio.write(body)
+        bio.write(packed)
+        chunk_end = bio.tell()
+        offsets = []
+        for cid, pairs in entries:
+            offsets.append(struct.pack('<HQ', cid, bio.tell()))
+            bio.write(_rec(0x07, struct.pack('<HI', cid, len(pairs)) + pairs))
+        index_len = bio.tell() - chunk_end
+        self.chunk_indexes.append(_rec(0x08, struct.pack(
+            '<QQQQ', start, end, chunk_start, chunk_end - chunk_start)
+            + struct.pack('<I', 10 * len(offsets)) + b''.join(offsets)
+            + struct.pack('<Q', index_len) + _str(self.compression)
+            + struct.pack('<QQ', len(packed), len(data))))
+
+    def _wait(self) -> None:
+        """Until every chunk handed to the worker is written."""
+        while self._futures:
+            self._futures.popleft().result()
+
+    def _drain(self) -> None:
+        self._wait()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def close(self, version: int, metadata: str) -> None:
+        """Finish the file as rosbags' McapWriter does (``version`` unused there too)."""
+        _ = version
+        self._flush_pending()
+        self._drain()
+        bio = self.bio
+        metadata_start = bio.tell()
+        entry = _str('serialized_metadata') + _str(metadata)
+        bio.write(_rec(0x0C, _str('rosbag2') + struct.pack('<I', len(entry)) + entry))
+        metadata_end = bio.tell()
+        bio.write(_rec(0x0F, struct.pack('<I', 0)))
+        schema_start = bio.tell()
+        for _, _, rec in self.schemas:
+            bio.write(rec)
+        channel_start = bio.tell()
+        for _, rec in self.channels:
+            bio.write(rec)
+        chunk_start = bio.tell()
+        for rec in self.chunk_indexes:
+            bio.write(rec)
+        metadata_index_start = bio.tell()
+        bio.write(_rec(0x0D, struct.pack('<QQ', metadata_start, metadata_end - metadata_start)
+                       + _str('rosbag2')))
+        statistics_start = bio.tell()
+        stats = sorted(self.channel_stats.items())
+        bio.write(_rec(0x0B, struct.pack(
+            '<QHIIIIQQ', sum(self.channel_stats.values()), len(self.schemas), len(self.channels),
+            0, 1, len(self.chunk_indexes), self.start, self.end)
+            + struct.pack('<I', 10 * len(stats)) + b''.join(struct.pack('<HQ', *s) for s in stats)))
+        summary_offset_start = bio.tell()
+        for op, a, b in ((0x03, schema_start, channel_start), (0x04, channel_start, chunk_start),
+                         (0x08, chunk_start, metadata_index_start),
+                         (0x0D, metadata_index_start, statistics_start),
+                         (0x0B, statistics_start, summary_offset_start)):
+            if b != a or op in (0x0D, 0x0B):
+                bio.write(_rec(0x0E, struct.pack('<BQQ', op, a, b - a)))
+        bio.write(_rec(0x02, struct.pack('<QQI', schema_start, summary_offset_start, 0)))
+        bio.write(b'\x89MCAP0\r\n')
+        bio.close()
+
+    def abort(self) -> None:
+        with contextlib.suppress(Exception):
+            self._drain()
+        self.bio.close()
+
+
+def _bulk_writer_class() -> type:
+    """rosbags' ``Writer`` with :class:`_BulkMcap` as its MCAP storage (metadata.yaml,
+    connections, QoS and hashes stay rosbags' own), plus :meth:`write_chunk`."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.rosbag2.enums import StoragePlugin
+
+    class BulkWriter(Writer):  # type: ignore[misc]
+        STORAGE_PLUGINS = {StoragePlugin.MCAP: _BulkMcap}  # noqa: RUF012
+
+        def write_chunk(self, data: bytes,
+                        index: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None:
+            """``index``: connection id → (log times, offsets of its records in ``data``)."""
+            if self.storage is None:
+                from rosbags.rosbag2 import WriterError
+
+                msg = 'Bag was not opened.'
+                raise WriterError(msg)
+            for cid, (logs, _) in index.items():
+                if logs.size:
+                    self.counts[cid] += int(logs.size)
+                    self.min_timestamp = min(int(logs.min()), self.min_timestamp)
+                    self.max_timestamp = max(int(logs.max()), self.max_timestamp)
+            self.storage.write_chunk(data, index)
+
+    return BulkWriter
+
+
+class _ChunkStream:
+    """Message records into MCAP chunks of about :data:`CHUNK_BYTES`, in order: a block's
+    rows of fixed-size records (:class:`cdr.RecordRows`, one row per sample) with single
+    records between them, or single records alone."""
+
+    def __init__(self, bag: BagWriter, layout: cdr.RecordRows, topics_: Sequence[str]) -> None:
+        self.bag = bag
+        self.layout = layout
+        self.columns = list(zip(topics_, layout.offsets))
+        self.per_chunk = max(1, CHUNK_BYTES // layout.width)
+
+    def block(self, rows: np.ndarray, logs: np.ndarray,
+              inserts: Sequence[tuple[int, str, int, bytes]]) -> None:
+        """``rows`` (m, width) with their log times; ``inserts``: (q, topic, log, payload),
+        a record to come before row q (q = m: after the last), q non-decreasing."""
+        m = rows.shape[0]
+        W = self.layout.width
+        recs = [(q, t, log, cdr.message_record(self.bag._conns[t].id, log, data))
+                for q, t, log, data in inserts]
+        a = 0
+        i = 0
+        while a < m or i < len(recs):
+            b = min(m, a + self.per_chunk)
+            # the inserts before rows a … b−1 (and those after the last row, with it)
+            j = i
+            while j < len(recs) and (recs[j][0] < b or (b == m and recs[j][0] <= m)):
+                j += 1
+            mine = recs[i:j]
+            pieces: list[Any] = []
+            index: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+            extra = np.zeros(b - a, dtype=np.int64)   # insert bytes before each row
+            at = a
+            size = 0
+            for q, t, log, rec in mine:
+                if q > at:
+                    pieces.append(rows[at:q].reshape(-1))
+                    size += (q - at) * W
+                    at = q
+                ls, os_ = index.setdefault(t, ([], []))
+                ls.append(np.array([log], dtype=np.int64))
+                os_.append(np.array([size], dtype=np.int64))
+                pieces.append(rec)
+                size += len(rec)
+                if q < b:
+                    extra[q - a:] += len(rec)
+            if at < b:
+                pieces.append(rows[at:b].reshape(-1))
+            if b > a:
+                start = np.arange(b - a, dtype=np.int64) * W + extra
+                lg = logs[a:b]
+                for t, off in self.columns:
+                    ls, os_ = index.setdefault(t, ([], []))
+                    ls.append(lg)
+                    os_.append(start + off)
+            self.bag.write_chunk(b''.join(pieces), {
+                t: (np.concatenate(ls), np.concatenate(os_)) for t, (ls, os_) in index.items()})
+            a, i = b, j
+            if a >= m and i >= len(recs):
+                break
 
 
 # =========================================================================== experiments
@@ -799,21 +1464,23 @@ def namespaces_for(filters: Sequence[str]) -> dict[str, str]:
     return {f: f for f in filters}
 
 
-def diagnostic_status(ns: str, pipe: EstimationPipeline, joint: str
+def diagnostic_status(ns: str, pipe: EstimationPipeline | Counters, joint: str
                       ) -> tuple[int, str, str, str, dict[str, str]]:
-    """A DiagnosticStatus tuple of one pipeline's counters (what ``/diagnostics`` carries)."""
-    level = 0 if not pipe.skipped and not pipe.resets else 1
-    message = 'ok' if level == 0 else f'{pipe.skipped} samples rejected, {pipe.resets} resets'
+    """A DiagnosticStatus tuple of one pipeline's counters (what ``/diagnostics`` carries);
+    ``pipe`` may be a :class:`pipeline.Counters` snapshot."""
+    c = pipe if isinstance(pipe, Counters) else pipe.counters()
+    level = 0 if not c.skipped and not c.resets else 1
+    message = 'ok' if level == 0 else f'{c.skipped} samples rejected, {c.resets} resets'
     values = {
-        'filter': pipe.config.filter,
-        'samples': str(pipe.samples),
-        'steps': str(pipe.steps),
-        'gaps': str(pipe.gaps),
-        'lost': str(pipe.lost),
-        'resets': str(pipe.resets),
-        'rejected': str(pipe.skipped),
-        **{f'rejected_{k}': str(v) for k, v in sorted(pipe.rejected.items())},
-        'mean_nis': f'{pipe.mean_nis:.6g}',
+        'filter': c.filter,
+        'samples': str(c.samples),
+        'steps': str(c.steps),
+        'gaps': str(c.gaps),
+        'lost': str(c.lost),
+        'resets': str(c.resets),
+        'rejected': str(c.skipped),
+        **{f'rejected_{k}': str(v) for k, v in sorted(c.rejected.items())},
+        'mean_nis': f'{c.mean_nis:.6g}',
     }
     return level, f'{ns}: estimator', message, joint, values
 
@@ -821,10 +1488,16 @@ def diagnostic_status(ns: str, pipe: EstimationPipeline, joint: str
 @dataclass(frozen=True)
 class EstimateSummary:
     path: Path
-    joint: JointSamples
+    joint: JointStats | JointSamples   #: what the input topic held (counts)
     namespaces: dict[str, str]
     counts: dict[str, int]
     pipelines: dict[str, EstimationPipeline]
+
+
+#: sample-filter steps from which the offline path loads numba's compiled loop (≈ 0.6 s
+#: to import and load, in the pipeline process if there is one) instead of the generated
+#: scalar loop (≈ 2.5 µs per step)
+NUMBA_BAG_STEPS = 300_000
 
 
 def estimate_bag(
@@ -841,6 +1514,9 @@ def estimate_bag(
     overwrite: bool = False,
     diagnostics_period: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
+    bulk: bool = True,
+    parallel: bool | None = None,
+    info: BagInfo | None = None,
 ) -> EstimateSummary:
     """Run the estimators over a bag's joint_states and write an estimate bag.
 
@@ -849,6 +1525,17 @@ def estimate_bag(
     time) with its input's stamp, under ``/<ns>/state``, ``covariance``, ``zone``,
     ``backlash_output`` and ``innovation``; ``/diagnostics`` every ``diagnostics_period``
     seconds of bag time and after the last sample.
+
+    ``bulk`` (default): the same, a block at a time with memory that does not grow with
+    the bag — the input's CDR read by :class:`JointStream`, the samples through
+    :meth:`EstimationPipeline.process_many` (the same outputs and counters as ``process``
+    per sample), the messages built as rows of MCAP records (:class:`cdr.RecordRows`)
+    with the very bytes of :func:`joint_state` and the others, and written as whole
+    chunks (:class:`_BulkMcap`).  ``parallel`` (default: on Linux with two or more CPUs,
+    for :data:`PARALLEL_MIN_SAMPLES` samples or more) runs the pipelines in a forked
+    process beside the reading and writing (:class:`_PipelineRunner`; the same calls, so
+    the same numbers).  ``bulk=False`` is the message-by-message reference.  ``info``:
+    the source's :func:`bag_info`, if the caller has it already.
     """
     if not filters:
         msg = 'filter: expected at least one'
@@ -858,10 +1545,6 @@ def estimate_bag(
         raise BagError(msg)
     cfg = filter_config or FilterConfig()
     spaces = namespaces_for(filters)
-    pipes = {ns: EstimationPipeline(model, PipelineConfig(filter=f, filter_config=cfg,
-                                                          gap_factor=gap_factor, max_fill=max_fill))
-             for ns, f in spaces.items()}
-    samples = read_joint_states(source, joint=joint, topic=topic)
     custom = {
         META_KIND: 'estimate',
         META_MODEL: json.dumps(model.to_dict(), sort_keys=True),
@@ -869,24 +1552,367 @@ def estimate_bag(
         META_CONFIG: filter_config_to_json(cfg),
         META_SOURCE: Path(source).name,
     }
+    pconf = {ns: PipelineConfig(filter=f, filter_config=cfg, gap_factor=gap_factor,
+                                max_fill=max_fill) for ns, f in spaces.items()}
+    diag_every = max(1, round(diagnostics_period / model.sample_time)) if diagnostics_period > 0 else 0
+    if not bulk:
+        return _estimate_per_message(source, out, model, spaces, pconf, custom, joint, topic,
+                                     overwrite, diag_every, progress)
+    source = Path(source)
+    check_output(Path(out), overwrite)    # before any work (BagWriter checks again)
+    if info is None or Path(info.path) != source:
+        info = bag_info(source)
+    name = find_joint_states_topic(info, topic)
+    total = info.topics[name].count
+    if parallel is None:
+        parallel = _parallel_default(total)
+    for fast_read in (True, False):
+        try:
+            return _estimate_bulk(source, Path(out), info, name, model, spaces, pconf, custom,
+                                  joint, overwrite, diag_every, progress, fast_read, parallel)
+        except _FastReadUnsupported:      # the bag is read again through rosbags
+            continue
+    msg = f'{source}: cannot read bag'    # pragma: no cover - the rosbags pass never signals
+    raise BagError(msg)
+
+
+def _estimate_topics(ns: str) -> dict[str, str]:
+    return {t: topics.estimator_topic(ns, t) for t in (
+        topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH,
+        EST_INNOVATION)}
+
+
+def _add_estimate_topics(bag: BagWriter, spaces: Mapping[str, str], diag: bool) -> None:
+    for ns in spaces:
+        t = _estimate_topics(ns)
+        bag.add_topic(t[topics.EST_STATE], JOINT_STATE)
+        bag.add_topic(t[topics.EST_COVARIANCE], FLOAT64_ARRAY)
+        bag.add_topic(t[topics.EST_ZONE], UINT8)
+        bag.add_topic(t[topics.EST_BACKLASH], FLOAT64)
+        bag.add_topic(t[EST_INNOVATION], JOINT_STATE)
+    if diag:
+        bag.add_topic(topics.DIAGNOSTICS, DIAGNOSTIC_ARRAY)
+
+
+def _check_template(tpl: cdr.PayloadTemplate, fill: Callable[[np.ndarray, Any], None],
+                    reference: Callable[[Any], bytes], value: Any) -> None:
+    """The template filled with ``value`` must be the reference serialiser's bytes."""
+    row = np.frombuffer(tpl.data, dtype=np.uint8).copy()[None, :]
+    fill(row, value)
+    if row.tobytes() != reference(value):
+        msg = 'internal error: a bulk message template differs from the serialiser'
+        raise AssertionError(msg)
+
+
+class _EstimateRows:
+    """The five records per sample of every namespace as one row (:class:`cdr.RecordRows`),
+    each payload a template of the per-message serialisers, filled from a
+    :class:`pipeline.Batch` per namespace."""
+
+    def __init__(self, model: SandwichModel, spaces: Sequence[str]) -> None:
+        n = model.n
+        names = model.state_names
+        rng = np.random.default_rng(12345)
+        stamp = BASE_STAMP_NS + 987_654_321
+        state = cdr.joint_state_template(joint_state(0, names, position=np.zeros(n)))
+        inn = cdr.joint_state_template(joint_state(0, INNOVATION_NAMES, position=[0.0, 0.0]))
+        cov0 = covariance_array(np.zeros((n, n)))
+        cov = cdr.PayloadTemplate(cov0, {'data': (len(cov0) - 8 * n * n, '<f8', n * n)})
+        zone = cdr.PayloadTemplate(uint8(0), {'data': (4, 'u1', 1)})
+        back = cdr.PayloadTemplate(float64(0.0), {'data': (4, '<f8', 1)})
+        # each template against its serialiser (values that fill every byte)
+        x, P = rng.normal(size=n), rng.normal(size=(n, n))
+
+        def fill_js(tpl: cdr.PayloadTemplate) -> Callable[[np.ndarray, Any], None]:
+            def fill(row: np.ndarray, v: Any) -> None:
+                sec, nsec = divmod(v[0], 1_000_000_000)
+                off = tpl.fields['sec'][0]
+                row[:, off:off + 4].view('<i4')[:] = sec
+                row[:, off + 4:off + 8].view('<u4')[:] = nsec
+                po = tpl.fields['position'][0]
+                row[:, po:po + 8 * len(v[1])].view('<f8')[:] = v[1]
+            return fill
+
+        def fill_data(tpl: cdr.PayloadTemplate, dt: str) -> Callable[[np.ndarray, Any], None]:
+            def fill(row: np.ndarray, v: Any) -> None:
+                off, _, count = tpl.fields['data']
+                row[:, off:off + np.dtype(dt).itemsize * count].view(dt)[:] = np.ravel(v)
+            return fill
+        _check_template(state, fill_js(state), lambda v: joint_state(v[0], names, position=v[1]),
+                        (stamp, x))
+        _check_template(inn, fill_js(inn), lambda v: joint_state(v[0], INNOVATION_NAMES,
+                                                                 position=v[1]),
+                        (stamp, [1.5, math.nan]))
+        _check_template(cov, fill_data(cov, '<f8'), covariance_array, P)
+        _check_template(zone, fill_data(zone, 'u1'), uint8, 3)
+        _check_template(back, fill_data(back, '<f8'), float64, -0.125)
+        self.spaces = list(spaces)
+        self.parts = [state, cov, zone, back, inn]
+        self.n = n
+
+    def layout(self, bag: BagWriter) -> tuple[cdr.RecordRows, list[str]]:
+        parts: list[tuple[int, cdr.PayloadTemplate]] = []
+        names: list[str] = []
+        for ns in self.spaces:
+            t = _estimate_topics(ns)
+            for topic_, tpl in zip((t[topics.EST_STATE], t[topics.EST_COVARIANCE],
+                                    t[topics.EST_ZONE], t[topics.EST_BACKLASH],
+                                    t[EST_INNOVATION]), self.parts):
+                parts.append((bag._conns[topic_].id, tpl))
+                names.append(topic_)
+        return cdr.RecordRows(parts), names
+
+    def fill(self, layout: cdr.RecordRows, batches: Sequence[Batch]) -> np.ndarray:
+        """The rows of records for the estimates of one block (same samples in every batch)."""
+        ref = batches[0]
+        m = len(ref)
+        n = self.n
+        rows = layout.empty(m)
+        layout.set_log_time(rows, ref.stamp_ns)
+        for i, b in enumerate(batches):
+            p = 5 * i
+            layout.set_stamp(rows, p, b.stamp_ns)
+            layout.field(rows, p, 'position')[:] = b.x
+            layout.field(rows, p + 1, 'data')[:] = b.P.reshape(m, n * n)
+            layout.field(rows, p + 2, 'data')[:, 0] = b.zone.astype(np.uint8)
+            layout.field(rows, p + 3, 'data')[:, 0] = b.v
+            layout.set_stamp(rows, p + 4, b.stamp_ns)
+            pos = layout.field(rows, p + 4, 'position')
+            pos[:, 0] = b.innovation
+            pos[:, 1] = b.innovation_var
+        return rows
+
+
+#: samples from which :func:`estimate_bag` runs the pipelines in a forked process beside
+#: the reading and writing (Linux, two or more usable CPUs); below (about one chunk of
+#: input, nothing to overlap) all in one
+PARALLEL_MIN_SAMPLES = 4000
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _parallel_default(samples: int) -> bool:
+    """Fork only where it is cheap and safe: Linux, two CPUs, no other Python thread
+    running here (a host with threads, e.g. a ROS executor, keeps everything in-process)."""
+    import threading
+
+    return (sys.platform.startswith('linux') and _usable_cpus() >= 2
+            and samples >= PARALLEL_MIN_SAMPLES and threading.active_count() == 1)
+
+
+def _pipeline_worker(pipes: dict[str, EstimationPipeline], jobs: Any, results: Any,
+                     numba: bool) -> None:
+    """The forked process of :class:`_PipelineRunner`: blocks in, batches out, then the
+    pipelines themselves (their counters and filter state) when the input ends."""
+    try:
+        if numba:
+            fast.have_numba()             # loaded: the whole-sequence runs take its loop
+        while True:
+            job = jobs.get()
+            if job is None:
+                results.put(('done', pipes))
+                return
+            stamp, u, vel, diag_at = job
+            results.put(('batches', [p.process_many(stamp, u, vel, snapshots=diag_at)
+                                     for p in pipes.values()]))
+    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
+        results.put(('error', f'{type(err).__name__}: {err}'))
+
+
+class _PipelineRunner:
+    """:meth:`EstimationPipeline.process_many` of every pipeline, a block at a time, here
+    or (``parallel``) in a forked child process, so that the filters run beside the
+    reading and writing: the same calls on the same samples, so the same batches.
+
+    :meth:`submit` hands a block over and returns the blocks finished by then, in order
+    (at most ``ahead`` are in the child at a time, so memory stays bounded); :meth:`drain`
+    the rest; :meth:`finish` the pipelines (the child's, with their counters).
+    """
+
+    def __init__(self, pipes: dict[str, EstimationPipeline], parallel: bool, ahead: int = 3,
+                 *, numba: bool = False) -> None:
+        self.pipes = pipes
+        self.ahead = ahead
+        self._pending: deque[Any] = deque()
+        self._proc: Any = None
+        if numba and not parallel:
+            fast.have_numba()             # loaded: the whole-sequence runs take its loop
+        if parallel:
+            import multiprocessing
+
+            ctx = multiprocessing.get_context('fork')
+            self._jobs = ctx.Queue()       # put() returns at once (a feeder thread sends)
+            self._results = ctx.Queue()
+            self._proc = ctx.Process(target=_pipeline_worker,
+                                     args=(pipes, self._jobs, self._results, numba),
+                                     name='sandwich-pipelines', daemon=True)
+            self._proc.start()
+
+    @property
+    def parallel(self) -> bool:
+        return self._proc is not None
+
+    def _get(self) -> Any:
+        import queue
+
+        while True:
+            try:
+                kind, value = self._results.get(timeout=1.0)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    msg = f'the pipeline process ended ({self._proc.exitcode})'
+                    raise BagError(msg) from None
+                continue
+            if kind == 'error':
+                msg = f'the pipeline process failed: {value}'
+                raise BagError(msg)
+            return kind, value
+
+    def submit(self, meta: Any, stamp: np.ndarray, u: np.ndarray, vel: np.ndarray,
+               diag_at: list[int]) -> list[tuple[Any, list[Batch]]]:
+        if self._proc is None:
+            return [(meta, [p.process_many(stamp, u, vel, snapshots=diag_at)
+                            for p in self.pipes.values()])]
+        self._jobs.put((stamp, u, vel, diag_at))
+        self._pending.append(meta)
+        done = []
+        while len(self._pending) >= self.ahead:
+            done.append((self._pending.popleft(), self._get()[1]))
+        return done
+
+    def drain(self) -> list[tuple[Any, list[Batch]]]:
+        done = []
+        while self._pending:
+            done.append((self._pending.popleft(), self._get()[1]))
+        return done
+
+    def finish(self) -> dict[str, EstimationPipeline]:
+        """The pipelines after the last block (the child's own, sent back; it then ends)."""
+        if self._proc is not None:
+            self.drain()
+            self._jobs.put(None)
+            kind, pipes = self._get()
+            assert kind == 'done'
+            self._proc.join(timeout=10)
+            self._proc = None
+            self.pipes = pipes
+        return self.pipes
+
+    def close(self) -> None:
+        """Stop the child if it still runs (after an error)."""
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            with contextlib.suppress(Exception):
+                proc.terminate()
+                proc.join(timeout=5)
+
+
+def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: SandwichModel,
+                   spaces: dict[str, str], pconf: Mapping[str, PipelineConfig],
+                   custom: Mapping[str, str], joint: str | None, overwrite: bool,
+                   diag_every: int, progress: Callable[[int, int], None] | None,
+                   fast_read: bool, parallel: bool) -> EstimateSummary:
+    """:func:`estimate_bag` a block at a time (see there); ``fast_read``: MCAP chunks read
+    directly (raises :class:`_FastReadUnsupported` where that cannot be vouched for)."""
+    pipes = {ns: EstimationPipeline(model, pconf[ns]) for ns in spaces}
+    stream_in = JointStream(source, info, name, joint, fast=fast_read)
+    total = info.topics[name].count
+    jname = stream_in.joint
+    # numba's loop costs ≈ 0.6 s to import and load, the scalar loop ≈ 2.5 µs per step
+    runner = _PipelineRunner(pipes, parallel, numba=total * len(spaces) >= NUMBA_BAG_STEPS)
+    k0 = 0                        # samples handed over so far
+
+    def feed(blk: JointBlock) -> list[tuple[tuple[int, list[int]], list[Batch]]]:
+        """Hand a block to the pipelines; the blocks they have finished by then."""
+        nonlocal k0
+        N = len(blk)
+        done = []
+        if N:
+            first = (-(k0 + 1)) % diag_every if diag_every else N
+            diag_at = list(range(first, N, diag_every)) if diag_every else []
+            done = runner.submit((k0, diag_at), blk.stamp_ns, blk.u, blk.velocity, diag_at)
+            k0 += N
+        if progress is not None:
+            progress(min(stream_in.messages, total), total)
+        return done
+
+    try:
+        blocks = stream_in.blocks()
+        # the first block goes to the pipelines before the output is set up (the typestore,
+        # the templates): with a pipeline process both go on at once
+        first_block = next(blocks, None)
+        early = feed(first_block) if first_block is not None else []
+        rows_of = _EstimateRows(model, list(spaces))
+        with BagWriter(out, overwrite=overwrite, custom_data=custom, bulk=True) as bag:
+            _add_estimate_topics(bag, spaces, bool(diag_every))
+            layout, row_topics = rows_of.layout(bag)
+            out_chunks = _ChunkStream(bag, layout, row_topics)
+            last_stamp = 0
+            last_diag = -1        # the sample after which /diagnostics was last written
+
+            def write(meta: tuple[int, list[int]], batches: list[Batch]) -> None:
+                nonlocal last_stamp, last_diag
+                b0, diag_at = meta        # the block's first sample, its /diagnostics points
+                ref = batches[0]
+                if any(not np.array_equal(b.index, ref.index) for b in batches[1:]):
+                    msg = 'internal error: the pipelines returned estimates for different samples'
+                    raise AssertionError(msg)   # process drops samples by stamp alone
+                rows = rows_of.fill(layout, batches)
+                logs = ref.stamp_ns
+                inserts = []
+                for j, p in enumerate(diag_at):
+                    q = int(np.searchsorted(ref.index, p, side='right'))
+                    if q:
+                        last_stamp = max(last_stamp, int(logs[q - 1]))
+                    if last_stamp:
+                        inserts.append((q, topics.DIAGNOSTICS, last_stamp, cdr.diagnostic_array(
+                            last_stamp, [diagnostic_status(ns, b.snapshots[j], jname)
+                                         for ns, b in zip(spaces, batches)])))
+                    last_diag = b0 + p
+                out_chunks.block(rows, logs, inserts)
+                if len(ref):
+                    last_stamp = max(last_stamp, int(logs[-1]))
+
+            for meta, batches in early:
+                write(meta, batches)
+            del early, first_block        # memory is one block's
+            for blk in blocks:
+                for meta, batches in feed(blk):
+                    write(meta, batches)
+            for meta, batches in runner.drain():
+                write(meta, batches)
+            pipes = runner.finish()
+            stats = stream_in.finish()
+            if diag_every and last_diag != k0 - 1 and last_stamp:
+                out_chunks.block(layout.empty(0), np.zeros(0, dtype=np.int64), [(
+                    0, topics.DIAGNOSTICS, last_stamp, cdr.diagnostic_array(
+                        last_stamp, [diagnostic_status(ns, p, jname) for ns, p in pipes.items()]))])
+            counts = dict(bag.counts)
+    finally:
+        runner.close()
+    return EstimateSummary(out, stats, spaces, counts, pipes)
+
+
+def _estimate_per_message(source: str | Path, out: str | Path, model: SandwichModel,
+                          spaces: dict[str, str], pconf: Mapping[str, PipelineConfig],
+                          custom: Mapping[str, str], joint: str | None, topic: str | None,
+                          overwrite: bool, diag_every: int,
+                          progress: Callable[[int, int], None] | None) -> EstimateSummary:
+    """:func:`estimate_bag` one message at a time: the reference for the bulk path."""
+    pipes = {ns: EstimationPipeline(model, pconf[ns]) for ns in spaces}
+    samples = read_joint_states(source, joint=joint, topic=topic)
     names = model.state_names
     N = len(samples)
-    diag_every = max(1, round(diagnostics_period / model.sample_time)) if diagnostics_period > 0 else 0
     diag_topic = topics.DIAGNOSTICS
     last_stamp = 0
     with BagWriter(out, overwrite=overwrite, custom_data=custom) as bag:
-        tnames = {ns: {t: topics.estimator_topic(ns, t) for t in (
-            topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH,
-            EST_INNOVATION)} for ns in spaces}
-        for ns in spaces:
-            t = tnames[ns]
-            bag.add_topic(t[topics.EST_STATE], JOINT_STATE)
-            bag.add_topic(t[topics.EST_COVARIANCE], FLOAT64_ARRAY)
-            bag.add_topic(t[topics.EST_ZONE], UINT8)
-            bag.add_topic(t[topics.EST_BACKLASH], FLOAT64)
-            bag.add_topic(t[EST_INNOVATION], JOINT_STATE)
-        if diag_every:
-            bag.add_topic(diag_topic, DIAGNOSTIC_ARRAY)
+        _add_estimate_topics(bag, spaces, bool(diag_every))
+        tnames = {ns: _estimate_topics(ns) for ns in spaces}
         stamps, us, vels = samples.stamp_ns.tolist(), samples.u.tolist(), samples.velocity.tolist()
         for k in range(N):
             stamp = stamps[k]

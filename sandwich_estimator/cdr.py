@@ -212,7 +212,7 @@ class JointStateParser:
     def __init__(self, joint: str, fallback: Fallback) -> None:
         self.joint = joint
         self.fallback = fallback
-        self._templates: dict[tuple[int, bytes], _Template | None] = {}
+        self._templates: dict[tuple[int, bytes], _Template | None] = {}   # (size, mask + bytes)
         self.templated = 0          #: messages read through a template
         self.single = 0             #: messages given to the fallback one by one
 
@@ -225,7 +225,7 @@ class JointStateParser:
             return None
         var = lay.variable()
         fixed = np.flatnonzero(~var)
-        key = (lay.size, row[fixed].tobytes())
+        key = (lay.size, np.packbits(var).tobytes() + row[fixed].tobytes())
         if key in self._templates:
             return self._templates[key]
         tpl = self._check(lay, data, fixed, row[fixed].copy())
@@ -417,56 +417,56 @@ def message_record(cid: int, log_ns: int, data: bytes) -> bytes:
 # --------------------------------------------------------------------------- plain CDR writing
 
 
-class _Out:
-    """A little-endian CDR writer for the few types written in plain Python here."""
+_STRINGS: dict[str, tuple[bytes, int]] = {}
 
-    def __init__(self) -> None:
-        self.buf = bytearray(CDR_LE)
 
-    def align(self, size: int) -> None:
-        pad = (-(len(self.buf) - 4)) % size
-        self.buf += b'\x00' * pad
-
-    def u32(self, value: int) -> None:
-        self.align(4)
-        self.buf += struct.pack('<I', value)
-
-    def i32(self, value: int) -> None:
-        self.align(4)
-        self.buf += struct.pack('<i', value)
-
-    def u8(self, value: int) -> None:
-        self.buf.append(value & 0xFF)
-
-    def string(self, text: str) -> None:
+def _cdr_string(text: str) -> tuple[bytes, int]:
+    """A CDR string that starts 4-aligned, padded so that what follows is 4-aligned too;
+    and the number of padding bytes (not part of the message if nothing follows)."""
+    enc = _STRINGS.get(text)
+    if enc is None:
         data = text.encode('utf-8')
-        self.u32(len(data) + 1)
-        self.buf += data
-        self.buf.append(0)
-
-    def stamp(self, stamp_ns: int) -> None:
-        sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-        self.i32(sec)
-        self.u32(nsec)
+        n = len(data) + 1
+        pad = (-n) % 4
+        enc = (struct.pack('<I', n) + data + b'\x00' * (1 + pad), pad)
+        if len(_STRINGS) > 4096:
+            _STRINGS.clear()
+        _STRINGS[text] = enc
+    return enc
 
 
 def diagnostic_array(stamp_ns: int, statuses: Sequence[tuple[int, str, str, str, Mapping[str, str]]]
                      ) -> bytes:
-    """diagnostic_msgs/DiagnosticArray, the bytes :func:`bags.diagnostic_array` gives."""
-    out = _Out()
-    out.stamp(stamp_ns)
-    out.string('')                                          # header.frame_id
-    out.u32(len(statuses))
+    """diagnostic_msgs/DiagnosticArray, the bytes :func:`bags.diagnostic_array` gives.
+
+    Strings and counts are 4-aligned, so the message is a concatenation of strings padded
+    to 4; only a status's level byte (align 1) goes into the padding of the string before
+    it, and the padding after the last string is not part of the message.
+    """
+    cache = _STRINGS
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    parts = [CDR_LE, struct.pack('<iI', sec, nsec), _cdr_string('')[0],
+             struct.pack('<I', len(statuses))]
+    append = parts.append
+    pad = 0
     for level, name, message, hardware_id, values in statuses:
-        out.u8(int(level))                                  # byte level
-        out.string(name)
-        out.string(message)
-        out.string(hardware_id)
-        out.u32(len(values))
+        byte = int(level) & 0xFF
+        if pad:         # the level byte (align 1) sits in the last string's padding
+            parts[-1] = parts[-1][:-pad] + bytes((byte,)) + b'\x00' * (pad - 1)
+        else:
+            append(struct.pack('<B3x', byte))
+        for text in (name, message, hardware_id):
+            enc, pad = cache.get(text) or _cdr_string(text)
+            append(enc)
+        append(struct.pack('<I', len(values)))
+        pad = 0
         for key, value in values.items():
-            out.string(str(key))
-            out.string(str(value))
-    return bytes(out.buf)
+            enc, pad = cache.get(key) or _cdr_string(str(key))
+            append(enc)
+            enc, pad = cache.get(value) or _cdr_string(str(value))
+            append(enc)
+    data = b''.join(parts)
+    return data[:len(data) - pad] if pad else data
 
 
 def as_uint8(buf: Any) -> np.ndarray:

@@ -502,6 +502,38 @@ def healthy(result: StepResult) -> bool:
     return asym <= 1e-9 * max(scale, 1e-300)
 
 
+def psd_ok(P: Any) -> bool:
+    """Whether a symmetric P is positive semi-definite to rounding: its smallest eigenvalue
+    > −δ, δ = 1e-12 · max diag P (≤ 1e-12 ‖P‖), tested as a Cholesky factorisation of P + δI
+    (≈ 4 µs at n = 4; the pipeline runs it every ``psd_every`` steps).  Non-finite: False.
+
+    ``pipeline._psd_rows`` is this over a stack, with the same operations in the same order.
+    """
+    rows = P.tolist() if isinstance(P, np.ndarray) else [list(r) for r in P]
+    n = len(rows)
+    scale = 0.0
+    for i in range(n):
+        scale = max(scale, rows[i][i])          # a NaN is skipped: it fails below
+    delta = 1e-12 * scale
+    L = [[0.0] * n for _ in range(n)]
+    for j in range(n):
+        Lj = L[j]
+        s = rows[j][j] + delta                  # s = P_jj + δ − Σ_q L_jq²
+        for q in range(j):
+            s = s - Lj[q] * Lj[q]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)                        # L_jj = √s
+        Lj[j] = d
+        for i in range(j + 1, n):
+            Li = L[i]
+            t = rows[i][j]                      # L_ij = (P_ij − Σ_q L_iq L_jq) / L_jj
+            for q in range(j):
+                t = t - Li[q] * Lj[q]
+            Li[j] = t / d
+    return True
+
+
 # --------------------------------------------------------------------------- numba loop
 
 

@@ -18,6 +18,7 @@ A sample whose measurement is missing (None or NaN) is a predict-only step.
 from __future__ import annotations
 
 import math
+import numbers
 import types
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -25,7 +26,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from .errors import ConfigError
+from .errors import ConfigError, ModelError
 from .model import ZONE_MEMORY, SandwichModel, backlash_step, covariance_matrix
 
 #: The paper's estimators; more register themselves in :data:`ESTIMATORS`.
@@ -133,26 +134,74 @@ class FilterConfig:
     x0: Any = None
     P0: Any = None
 
+    def __post_init__(self) -> None:
+        """What can be checked without the model: types, finiteness, signs, Q PSD, P0 PD
+        (the lengths against the model's order are checked by :meth:`resolve`)."""
+        _check_R(self.R)
+        for key, value, definite in (('Q', self.Q, False), ('P0', self.P0, True)):
+            if value is not None:
+                _covariance(value, key, None, definite=definite)
+        if self.x0 is not None:
+            _x0(self.x0, None)
+
     def resolve(self, model: SandwichModel) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
         n = model.n
-        Q = model.Q if self.Q is None else covariance_matrix(self.Q, 'Q', n)
-        if self.R is None:
-            R = model.R
-        else:
-            if isinstance(self.R, bool) or not isinstance(self.R, (int, float)) or not (
-                    math.isfinite(self.R) and self.R > 0):
-                msg = f'R: expected a finite number > 0, found {self.R!r}'
-                raise ConfigError(msg)
-            R = float(self.R)
-        if self.x0 is None:
-            x0 = np.array(model.x0, dtype=float)
-        else:
-            x0 = np.array(self.x0, dtype=float).reshape(-1)
-            if x0.shape != (n,) or not np.all(np.isfinite(x0)):
-                msg = f'x0: expected {n} finite numbers, found {self.x0!r}'
-                raise ConfigError(msg)
-        P0 = model.P0 if self.P0 is None else covariance_matrix(self.P0, 'P0', n, definite=True)
+        Q = model.Q if self.Q is None else _covariance(self.Q, 'Q', n)
+        R = model.R if self.R is None else _check_R(self.R)
+        x0 = np.array(model.x0, dtype=float) if self.x0 is None else _x0(self.x0, n)
+        P0 = model.P0 if self.P0 is None else _covariance(self.P0, 'P0', n, definite=True)
         return np.array(Q), R, x0, np.array(P0)
+
+
+def _check_R(value: Any) -> float:
+    """R: None passes (the model's), else a real number, finite and > 0."""
+    if value is None:
+        return math.nan
+    msg = f'R: expected a finite number > 0, found {value!r}'
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ConfigError(msg)
+    try:
+        R = float(value)
+    except OverflowError as err:                 # an int beyond the float range
+        raise ConfigError(msg) from err
+    if not (math.isfinite(R) and R > 0):
+        raise ConfigError(msg)
+    return R
+
+
+def _covariance(value: Any, key: str, n: int | None, *, definite: bool = False) -> np.ndarray:
+    """:func:`~sandwich_estimator.model.covariance_matrix` as a ConfigError; ``n`` None: the
+    order the value itself implies (a scalar 1, a list its length, a matrix its rows)."""
+    if n is None:
+        msg = f'{key}: expected a number, a list of numbers or a square matrix, found {value!r}'
+        if isinstance(value, (bool, str, bytes)):
+            raise ConfigError(msg)
+        try:
+            arr = np.array(value, dtype=float)
+        except (TypeError, ValueError, OverflowError) as err:   # ragged, not numbers
+            raise ConfigError(msg) from err
+        if arr.ndim > 2 or (arr.ndim == 2 and arr.shape[0] != arr.shape[1]) or arr.size == 0:
+            raise ConfigError(msg)
+        n = 1 if arr.ndim == 0 else arr.shape[0]
+    try:
+        return covariance_matrix(value, key, n, definite=definite)
+    except ModelError as err:
+        raise ConfigError(str(err)) from err
+
+
+def _x0(value: Any, n: int | None) -> np.ndarray:
+    """x0: a list of n (any n ≥ 1 if None) finite numbers."""
+    want = f'{n}' if n is not None else 'n ≥ 1'
+    msg = f'x0: expected {want} finite numbers, found {value!r}'
+    if isinstance(value, (str, bytes, bool)):
+        raise ConfigError(msg)
+    try:
+        x0 = np.array(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ConfigError(msg) from err
+    if (x0.shape != (n,) if n is not None else x0.shape[0] == 0) or not np.all(np.isfinite(x0)):
+        raise ConfigError(msg)
+    return x0
 
 
 class Estimator(Protocol):

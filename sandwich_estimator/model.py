@@ -13,6 +13,8 @@ The zone index ``i`` is the paper's: 1 up-linear, 2 memory, 3 down-linear.
 from __future__ import annotations
 
 import math
+import numbers
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -45,8 +47,9 @@ class Backlash:
     def __post_init__(self) -> None:
         for key in ('m1', 'm2', 'D1', 'D2'):
             value = getattr(self, key)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                msg = f'backlash.{key}: expected a finite number > 0, found {value!r}'
+            f = _finite(value)
+            if f is None or not f > 0:
+                msg = f'backlash.{key}: expected a finite number > 0, found {_brief(value)}'
                 raise ModelError(msg)
 
     def step(self, o: float, o_prev: float, v_prev: float) -> tuple[int, float]:
@@ -71,12 +74,30 @@ def backlash_step(
     return ZONE_MEMORY, v_prev
 
 
+def _brief(value: Any, limit: int = 200) -> str:
+    """``repr(value)``, cut to ``limit`` characters (error messages stay one short line)."""
+    text = repr(value)
+    return text if len(text) <= limit else f'{text[:limit]}… ({len(text)} characters)'
+
+
+def _finite(value: Any) -> float | None:
+    """``float(value)`` for a real number (not a bool) that is finite as a float, else None
+    (an int beyond the float range included)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        return None
+    try:
+        f = float(value)
+    except (OverflowError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
 def _as_matrix(value: Any, key: str, shape: tuple[int | None, int | None]) -> np.ndarray:
     """A finite float matrix of the given shape (None = any), or a ModelError naming ``key``."""
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as err:
-        msg = f'{key}: expected a numeric matrix, found {value!r}'
+    except (TypeError, ValueError, OverflowError, RecursionError) as err:
+        msg = f'{key}: expected a numeric matrix, found {_brief(value)}'
         raise ModelError(msg) from err
     if arr.ndim == 1 and shape[0] is not None and shape[0] == 1 and shape[1] is not None:
         arr = arr.reshape(1, -1)
@@ -85,7 +106,7 @@ def _as_matrix(value: Any, key: str, shape: tuple[int | None, int | None]) -> np
         msg = f'{key}: expected shape {want}, found {arr.shape if arr.ndim != 0 else "a scalar"}'
         raise ModelError(msg)
     if not np.all(np.isfinite(arr)):
-        msg = f'{key}: expected finite values, found {arr.tolist()!r}'
+        msg = f'{key}: expected finite values, found {_brief(arr.tolist())}'
         raise ModelError(msg)
     return arr
 
@@ -93,15 +114,15 @@ def _as_matrix(value: Any, key: str, shape: tuple[int | None, int | None]) -> np
 def _as_vector(value: Any, key: str, n: int | None = None) -> np.ndarray:
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as err:
-        msg = f'{key}: expected a list of numbers, found {value!r}'
+    except (TypeError, ValueError, OverflowError, RecursionError) as err:
+        msg = f'{key}: expected a list of numbers, found {_brief(value)}'
         raise ModelError(msg) from err
     if arr.ndim != 1 or (n is not None and arr.shape[0] != n) or arr.shape[0] == 0:
         want = f'({n},)' if n is not None else '(n,) with n ≥ 1'
         msg = f'{key}: expected shape {want}, found {arr.shape if arr.ndim != 0 else "a scalar"}'
         raise ModelError(msg)
     if not np.all(np.isfinite(arr)):
-        msg = f'{key}: expected finite values, found {arr.tolist()!r}'
+        msg = f'{key}: expected finite values, found {_brief(arr.tolist())}'
         raise ModelError(msg)
     return arr
 
@@ -116,8 +137,9 @@ def covariance_matrix(value: Any, key: str, n: int, *, definite: bool = False) -
         raise ModelError(msg)
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as err:
-        msg = f'{key}: expected a number, a list of {n} or a {n}x{n} matrix, found {value!r}'
+    except (TypeError, ValueError, OverflowError, RecursionError) as err:
+        msg = (f'{key}: expected a number, a list of {n} or a {n}x{n} matrix, '
+               f'found {_brief(value)}')
         raise ModelError(msg) from err
     if arr.ndim == 0:
         mat = float(arr) * np.eye(n)
@@ -129,11 +151,11 @@ def covariance_matrix(value: Any, key: str, n: int, *, definite: bool = False) -
         msg = f'{key}: expected a number, a list of {n} or a {n}x{n} matrix, found shape {arr.shape}'
         raise ModelError(msg)
     if not np.all(np.isfinite(mat)):
-        msg = f'{key}: expected finite values, found {np.asarray(value).tolist()!r}'
+        msg = f'{key}: expected finite values, found {_brief(np.asarray(value).tolist())}'
         raise ModelError(msg)
     scale = max(float(np.max(np.abs(mat))), 1e-300)
     if np.max(np.abs(mat - mat.T)) > 1e-9 * scale:
-        msg = f'{key}: expected a symmetric matrix, found {mat.tolist()!r}'
+        msg = f'{key}: expected a symmetric matrix, found {_brief(mat.tolist())}'
         raise ModelError(msg)
     mat = 0.5 * (mat + mat.T)
     smallest = float(np.min(np.linalg.eigvalsh(mat)))
@@ -295,13 +317,14 @@ class SandwichModel:
 
 
 def _positive(value: Any, key: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        msg = f'{key}: expected a number > 0, found {value!r}'
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        msg = f'{key}: expected a number > 0, found {_brief(value)}'
         raise ModelError(msg)
-    if not (math.isfinite(value) and value > 0):
-        msg = f'{key}: expected a finite number > 0, found {value!r}'
+    f = _finite(value)
+    if f is None or not f > 0:
+        msg = f'{key}: expected a finite number > 0, found {_brief(value)}'
         raise ModelError(msg)
-    return float(value)
+    return f
 
 
 #: the keys each section of a model file may hold (DESIGN §4)
@@ -372,11 +395,11 @@ def model_from_dict(data: Any, *, default_name: str = 'model') -> SandwichModel:
     _check_keys(initial, 'initial')
     name = data.get('name', default_name)
     if not isinstance(name, str) or not name:
-        msg = f'name: expected a non-empty string, found {name!r}'
+        msg = f'name: expected a non-empty string, found {_brief(name)}'
         raise ModelError(msg)
     excitation = data.get('excitation', 'square_sine')
     if not isinstance(excitation, str):
-        msg = f'excitation: expected one of {", ".join(EXCITATIONS)}, found {excitation!r}'
+        msg = f'excitation: expected one of {", ".join(EXCITATIONS)}, found {_brief(excitation)}'
         raise ModelError(msg)
     return SandwichModel(
         name=name,
@@ -404,12 +427,106 @@ def _missing(key: str) -> Any:
 
 
 MAX_MODEL_FILE_BYTES = 1 << 20
+#: a model file's YAML, expanded (every alias counted as a copy of what it names), may hold
+#: at most this many nodes, nested at most this deep; a model of order 20 needs about 1 000
+MAX_MODEL_NODES = 100_000
+MAX_MODEL_DEPTH = 32
+
+
+def _check_node_graph(root: yaml.Node) -> None:
+    """Refuse a composed YAML graph whose expansion would be large (an alias bomb, "billion
+    laughs": ``yaml.safe_load`` builds shared objects, but every consumer expands them),
+    recursive (an alias inside what it names) or deeply nested, before anything is built.
+
+    One iterative pass over the distinct nodes: expanded size = 1 + Σ children's sizes.
+    """
+    size: dict[int, int] = {}
+    on_path: set[int] = set()
+    stack: list[tuple[yaml.Node, int, bool]] = [(root, 1, False)]
+    while stack:
+        node, depth, done = stack.pop()
+        key = id(node)
+        kids: list[yaml.Node] = []
+        if isinstance(node, yaml.SequenceNode):
+            kids = list(node.value)
+        elif isinstance(node, yaml.MappingNode):
+            kids = [item for pair in node.value for item in pair]
+        if done:
+            on_path.discard(key)
+            total = 1 + sum(size[id(k)] for k in kids)
+            if total > MAX_MODEL_NODES:
+                msg = (f'YAML expands to more than {MAX_MODEL_NODES} nodes (anchors and '
+                       'aliases used as an alias bomb?)')
+                raise ModelError(msg)
+            size[key] = total
+            continue
+        if key in size:
+            continue
+        if key in on_path:
+            msg = 'YAML alias refers to a node that contains it (a recursive structure)'
+            raise ModelError(msg)
+        if depth > MAX_MODEL_DEPTH:
+            msg = f'YAML nested deeper than {MAX_MODEL_DEPTH} levels'
+            raise ModelError(msg)
+        on_path.add(key)
+        stack.append((node, depth, True))
+        stack.extend((k, depth + 1, False) for k in kids if id(k) not in size)
+
+
+def _flow_depth(text: str) -> int:
+    """The deepest run of open flow brackets (``[``, ``{``) in the text, wherever they stand.
+
+    A cheap look before parsing: the YAML scanner takes seconds on 10⁵ nested brackets
+    (about 3 s at 2·10⁵, far longer under a memory tracer), the composer then fails anyway.
+    Brackets in comments or strings count too; balanced ones change nothing.
+    """
+    depth = top = 0
+    for ch in re.sub(r'[^\[\]{}]+', '', text):
+        if ch in '[{':
+            depth += 1
+            top = max(top, depth)
+        elif depth:
+            depth -= 1
+    return top
+
+
+def _safe_yaml(text: str) -> Any:
+    """``yaml.safe_load`` with :func:`_check_node_graph` between composing and building.
+
+    Every failure is a ModelError: YAML errors, python/* tags (the safe loader has no
+    constructor for them), integers of more digits than Python converts, nesting deeper
+    than the parser's stack.
+    """
+    if _flow_depth(text) > MAX_MODEL_DEPTH:
+        msg = f'YAML nested deeper than {MAX_MODEL_DEPTH} levels'
+        raise ModelError(msg)
+    loader = yaml.SafeLoader(text)
+    try:
+        try:
+            node = loader.get_single_node()
+        except RecursionError as err:
+            msg = 'YAML nested too deeply to parse'
+            raise ModelError(msg) from err
+        if node is None:
+            return None
+        _check_node_graph(node)
+        try:
+            return loader.construct_document(node)
+        except (ValueError, OverflowError, RecursionError) as err:
+            if isinstance(err, yaml.YAMLError):
+                raise
+            msg = f'YAML value cannot be read: {err}'
+            raise ModelError(msg) from err
+    finally:
+        loader.dispose()
 
 
 def load_model(name_or_path: str | Path) -> SandwichModel:
     """A built-in model by name (``xaxis``, ``paper_sim``) or a model YAML file by path.
 
-    The file is parsed with ``yaml.safe_load`` (no Python object tags).
+    The file is parsed with the safe loader (no Python object tags), at most
+    :data:`MAX_MODEL_FILE_BYTES` long, and its node graph checked before anything is built
+    (:func:`_check_node_graph`: alias bombs, recursive aliases, deep nesting are refused).
     """
     text: str
     source: str
@@ -433,9 +550,12 @@ def load_model(name_or_path: str | Path) -> SandwichModel:
             msg = f'{path}: cannot read model file: {err}'
             raise ModelError(msg) from err
     try:
-        data = yaml.safe_load(text)
+        data = _safe_yaml(text)
     except yaml.YAMLError as err:
         msg = f'{source}: not valid YAML: {err}'.replace('\n', ' ')
+        raise ModelError(msg) from err
+    except ModelError as err:
+        msg = f'{source}: {err}'.replace('\n', ' ')
         raise ModelError(msg) from err
     default_name = Path(str(name_or_path)).stem
     try:

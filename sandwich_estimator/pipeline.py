@@ -8,7 +8,9 @@ samples (gaps), non-finite values and the health of the filter, each counted wit
 
 from __future__ import annotations
 
+import copy
 import math
+import numbers
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,7 +26,7 @@ from .model import SandwichModel
 
 #: reasons a sample is not used as it came (keys of :attr:`EstimationPipeline.rejected`)
 REJECT_REASONS = ('bad_velocity', 'bad_voltage', 'old_stamp', 'duplicate_stamp', 'zero_stamp',
-                  'unhealthy')
+                  'outlier', 'unhealthy')
 
 
 @dataclass(frozen=True)
@@ -34,24 +36,53 @@ class PipelineConfig:
     filter: estimator name; gap_factor: a stamp step above ``gap_factor`` sample times counts
     as lost samples, filled with predict steps holding the last input (at most
     ``max_fill`` of them; a longer silence re-initialises the filter at the next sample).
+
+    nis_gate: the innovation gate, a threshold on ν²/S (χ²₁: 8.81 rejects 0.3 % of good
+    samples); a sample above it is an ``outlier``, taken as predict-only.  None or 0: no gate
+    (the default).  gate_limit: after this many outliers in a row the filter, not the data,
+    is taken to be wrong: P[k|k−1] is inflated so that the sample's ν²/S equals the gate and
+    the sample is used (counted in ``inflations``), instead of locking out for good.
+    psd_every: every this many steps P[k|k] must pass a Cholesky test of positive
+    semi-definiteness (smallest eigenvalue > −1e-12 · max diag P) besides the every-step
+    finite and symmetric tests; 0: never.  A failed test re-initialises the filter
+    (``unhealthy``).
     """
 
     filter: str = 'mkf'
     filter_config: FilterConfig = field(default_factory=FilterConfig)
     gap_factor: float = 1.5
     max_fill: int = 1000
+    nis_gate: float | None = None
+    gate_limit: int = 50
+    psd_every: int = 16
 
     def __post_init__(self) -> None:
-        if self.filter not in ESTIMATORS or self.filter == 'oracle':
+        if not isinstance(self.filter, str) or self.filter not in ESTIMATORS or (
+                self.filter == 'oracle'):
             names = ', '.join(n for n in ESTIMATORS if n != 'oracle')
             msg = f'filter: expected one of {names}, found {self.filter!r}'
             raise ConfigError(msg)
-        if not (math.isfinite(self.gap_factor) and self.gap_factor > 1.0):
+        if not isinstance(self.filter_config, FilterConfig):
+            msg = f'filter_config: expected a FilterConfig, found {self.filter_config!r}'
+            raise ConfigError(msg)
+        if not (_real(self.gap_factor) and math.isfinite(self.gap_factor)
+                and self.gap_factor > 1.0):
             msg = f'gap_factor: expected a finite number > 1, found {self.gap_factor!r}'
             raise ConfigError(msg)
-        if self.max_fill < 0:
-            msg = f'max_fill: expected an integer ≥ 0, found {self.max_fill!r}'
+        for key, low in (('max_fill', 0), ('gate_limit', 1), ('psd_every', 0)):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+                msg = f'{key}: expected an integer ≥ {low}, found {value!r}'
+                raise ConfigError(msg)
+        gate = self.nis_gate
+        if gate is not None and not (_real(gate) and math.isfinite(gate) and gate >= 0.0):
+            msg = f'nis_gate: expected None, 0 (no gate) or a finite number > 0, found {gate!r}'
             raise ConfigError(msg)
+
+
+def _real(value: Any) -> bool:
+    """A real number, not a bool (a bool is an int to Python)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 class Output(NamedTuple):
@@ -63,7 +94,7 @@ class Output(NamedTuple):
 
 
 #: codes of :attr:`Batch.rejected` (0: the sample was used as it came)
-BATCH_REJECTED = (None, 'bad_velocity', 'bad_voltage')
+BATCH_REJECTED = (None, 'bad_velocity', 'bad_voltage', 'outlier')
 
 #: clean stretches shorter than this go through :meth:`EstimationPipeline.process` anyway
 #: (the whole-sequence call costs more than a few steps)
@@ -82,6 +113,7 @@ class Counters(NamedTuple):
     rejected: dict[str, int]
     nis_sum: float
     nis_count: int
+    inflations: int = 0      #: gate lock-outs ended by inflating P (:class:`PipelineConfig`)
 
     @property
     def skipped(self) -> int:
@@ -124,6 +156,8 @@ class EstimationPipeline:
         self.estimator: Estimator = make_estimator(self.config.filter, model,
                                                    self.config.filter_config)
         self.period_ns = int(round(model.sample_time * 1e9))
+        self._gate = float(self.config.nis_gate or 0.0)      # 0.0: no gate
+        self._psd_every = int(self.config.psd_every)
         self.reset_counters()
         self.reset()
 
@@ -132,6 +166,7 @@ class EstimationPipeline:
         self.estimator.reset()
         self.last_stamp_ns: int | None = None
         self.last_u = 0.0
+        self.outliers_in_row = 0    # consecutive gate rejections
 
     def reset_counters(self) -> None:
         self.samples = 0            # samples received
@@ -142,6 +177,7 @@ class EstimationPipeline:
         self.rejected: Counter[str] = Counter()
         self.nis_sum = 0.0
         self.nis_count = 0
+        self.inflations = 0         # gate lock-outs ended by inflating P
 
     @property
     def skipped(self) -> int:
@@ -187,8 +223,13 @@ class EstimationPipeline:
             y = None
         if rejected:
             self.rejected[rejected] += 1
-        result = self.estimator.step(u, y)
-        if not self._healthy(result):
+        if self._gate and y is not None:
+            result, rejected = self._gated_step(u, y)
+        else:
+            result = self.estimator.step(u, y)
+        every = self._psd_every
+        if not self._healthy(result) or (
+                every and (self.steps + 1) % every == 0 and not fast.psd_ok(result.P)):
             self.resets += 1
             self.rejected['unhealthy'] += 1
             self.estimator.reset()
@@ -202,11 +243,39 @@ class EstimationPipeline:
             self.nis_count += 1
         return Output(stamp_ns, result, rejected)
 
+    def _gated_step(self, u: float, y: float) -> tuple[StepResult, str | None]:
+        """The step with the innovation gate: ν²/S above ``nis_gate`` makes it predict-only
+        (``outlier``), unless ``gate_limit`` samples in a row were: then P[k|k−1] is inflated
+        by f = (ν²/gate − R)/(S − R), so that this sample's ν²/S is the gate, and it is used.
+
+        The step is taken, and undone if it must not stand: ν and S are the prior's, which
+        is what the step computes first anyway.
+        """
+        est = self.estimator
+        saved = _snapshot(est)
+        result = est.step(u, y)
+        nu, S = result.innovation, result.innovation_var
+        if not result.updated or not nu * nu > self._gate * S:   # within the gate (or unused)
+            self.outliers_in_row = 0
+            return result, None
+        _restore(est, saved)
+        if self.outliers_in_row < self.config.gate_limit:
+            self.outliers_in_row += 1
+            self.rejected['outlier'] += 1
+            return est.step(u, None), 'outlier'
+        R = float(getattr(est, 'R', 0.0))
+        factor = (nu * nu / self._gate - R) / (S - R) if S > R else math.inf
+        if _inflate(est, max(factor, 1.0) if math.isfinite(factor) else 1e6):
+            self.inflations += 1
+        self.outliers_in_row = 0
+        return est.step(u, y), None
+
     # ------------------------------------------------------------------ whole blocks
     def counters(self) -> Counters:
         """A snapshot of the counters."""
         return Counters(self.config.filter, self.samples, self.steps, self.gaps, self.lost,
-                        self.resets, dict(self.rejected), self.nis_sum, self.nis_count)
+                        self.resets, dict(self.rejected), self.nis_sum, self.nis_count,
+                        self.inflations)
 
     def _whole_sequence_ok(self) -> bool:
         """Whether the estimator's ``run`` is its ``step`` in a loop, bit for bit: the paper's
@@ -215,7 +284,8 @@ class EstimationPipeline:
         (and larger models, whose step is the numpy reference) take every sample alone."""
         est = self.estimator
         return (type(est) is SwitchedKalmanFilter and est.name in ('mkf', 'mkf_paper', 'kf')
-                and getattr(est, '_scalar', None) is not None)
+                and getattr(est, '_scalar', None) is not None
+                and not self._gate)             # the gate decides sample by sample
 
     def process_many(self, stamp_ns: Any, u: Any, velocity: Any,
                      snapshots: Sequence[int] = ()) -> Batch:
@@ -333,7 +403,12 @@ class EstimationPipeline:
         est = self.estimator
         saved = (est.x.copy(), est.P.copy(), est.o_prev, est.v_prev, est.k)
         res = est.run(us[k:j], ys[k:j])
-        bad = np.flatnonzero(~_healthy_rows(res.x, res.P, res.v))
+        ok = _healthy_rows(res.x, res.P, res.v)
+        every = self._psd_every
+        if every:                                          # the steps process tests for PSD
+            first = (-(self.steps + 1)) % every            # row r is step self.steps + r + 1
+            ok[first::every] &= _psd_rows(res.P[first::every])
+        bad = np.flatnonzero(~ok)
         if bad.size:                                       # back to before it; run up to it
             stop = int(bad[0])
             est.x, est.P, est.o_prev, est.v_prev, est.k = saved
@@ -364,7 +439,7 @@ class EstimationPipeline:
                 c = int(ncount[p])
                 taken.append(Counters(self.config.filter, base_samples + p + 1, base_steps + p + 1,
                                       self.gaps, self.lost, self.resets, dict(self.rejected),
-                                      nis[c], base_count + c))
+                                      nis[c], base_count + c, self.inflations))
                 si += 1
             self.samples += L
             self.steps += L
@@ -388,3 +463,62 @@ def _healthy_rows(x: np.ndarray, P: np.ndarray, v: np.ndarray) -> np.ndarray:
         scale = np.maximum(aP.max(axis=(1, 2), initial=0.0), 1e-300)
         asym = np.abs(P - P.transpose(0, 2, 1)).max(axis=(1, 2), initial=0.0)
     return ok & (asym <= 1e-9 * scale)
+
+
+def _psd_rows(P: np.ndarray) -> np.ndarray:
+    """:func:`fast.psd_ok` per row of a stack (m, n, n), the same operations in the same order
+    (so the same answer bit for bit): a Cholesky factorisation of P + δI, δ = 1e-12 max diag P."""
+    m, n = P.shape[0], P.shape[-1]
+    ok = np.ones(m, dtype=bool)
+    if not m:
+        return ok
+    with np.errstate(all='ignore'):
+        diag = np.diagonal(P, axis1=1, axis2=2)
+        delta = 1e-12 * np.maximum(diag.max(axis=1), 0.0)
+        L = np.zeros_like(P)
+        for j in range(n):
+            sj = P[:, j, j] + delta
+            for q in range(j):
+                sj = sj - L[:, j, q] * L[:, j, q]
+            ok &= sj > 0.0
+            d = np.sqrt(np.where(ok, sj, 1.0))
+            L[:, j, j] = d
+            for i in range(j + 1, n):
+                t = P[:, i, j]
+                for q in range(j):
+                    t = t - L[:, i, q] * L[:, j, q]
+                L[:, i, j] = t / d
+    return ok
+
+
+def _snapshot(est: Estimator) -> dict[str, Any]:
+    """What undoing one step needs.  The paper's filters, ``mkf_aug`` and ``imm`` replace
+    their state at every step (a tuple, new arrays, a new list), never change it in place,
+    so a copy of the attribute dict is enough; other estimators (the particle filter: its
+    particles and random generator) get a deep copy, the model shared."""
+    from .augmented import AugmentedMKF
+    from .imm import IMMEstimator
+
+    if type(est) in (SwitchedKalmanFilter, AugmentedMKF, IMMEstimator):
+        return est.__dict__.copy()
+    return copy.deepcopy(est.__dict__, {id(est.model): est.model})
+
+
+def _restore(est: Estimator, saved: dict[str, Any]) -> None:
+    est.__dict__.update(saved)
+
+
+def _inflate(est: Estimator, factor: float) -> bool:
+    """P[k|k−1] ← factor · P[k|k−1] for the estimators whose prior covariance is known here:
+    the paper's filters (P), ``mkf_aug`` (Pz) and ``imm`` (each component's); False if none."""
+    if isinstance(est, SwitchedKalmanFilter):
+        est.P = factor * est.P
+        return True
+    if isinstance(getattr(est, 'Pz', None), np.ndarray):
+        est.Pz = factor * est.Pz                           # type: ignore[attr-defined]
+        return True
+    comps = getattr(est, 'comps', None)
+    if isinstance(comps, list) and all(isinstance(c, tuple) and len(c) == 3 for c in comps):
+        est.comps = [(lw, mu, factor * P) for lw, mu, P in comps]  # type: ignore[attr-defined]
+        return True
+    return False

@@ -1,0 +1,658 @@
+"""The fast offline path: CDR read and written in bulk, MCAP chunks read and written whole,
+whole-sequence pipeline stretches, a forked pipeline process.  Each is checked against the
+message-by-message reference it replaces: the same samples, the same estimates and
+counters, the same messages (payload bytes, log times, order) read back by both the
+rosbags and the mcap readers; memory that does not grow with the bag.
+
+No rclpy here.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from sandwich_estimator import bags, cdr, fast
+from sandwich_estimator.filters import FilterConfig
+from sandwich_estimator.model import load_model
+from sandwich_estimator.pipeline import BATCH_REJECTED, EstimationPipeline, PipelineConfig
+
+T_NS = 20_000_000
+BASE = bags.BASE_STAMP_NS
+
+
+# --------------------------------------------------------------------------- references
+
+
+def reference_read(path: Path, joint: str = 'x_axis', topic: str = '/joint_states'
+                   ) -> tuple[list[tuple[int, float, float, int]], Counter[str], int]:
+    """The reading as it was: every message through the typestore and joint_sample."""
+    rows, bad, total = [], Counter(), 0
+    for _, msgtype, log, data in bags.iter_raw(path, [topic]):
+        total += 1
+        try:
+            msg = bags.deserialize(data, msgtype)
+        except Exception:  # noqa: BLE001
+            bad['malformed'] += 1
+            continue
+        r = bags.joint_sample(msg, joint)
+        if r.reason is not None:
+            bad[r.reason] += 1
+            continue
+        rows.append((r.stamp_ns, r.u, r.velocity, log))
+    return rows, bad, total
+
+
+def same_floats(a: Any, b: Any) -> bool:
+    return np.asarray(a, dtype=float).tobytes() == np.asarray(b, dtype=float).tobytes()
+
+
+def assert_reads_like_reference(path: Path, **kw: Any) -> bags.JointSamples:
+    rows, bad, total = reference_read(path, **kw)
+    js = bags.read_joint_states(path, **{k: v for k, v in kw.items() if k != 'topic'},
+                                topic=kw.get('topic'))
+    assert js.messages == total and js.malformed == dict(bad)
+    assert js.stamp_ns.tolist() == [r[0] for r in rows]
+    assert same_floats(js.u, [r[1] for r in rows])            # NaN payloads too
+    assert same_floats(js.velocity, [r[2] for r in rows])
+    assert js.log_ns.tolist() == [r[3] for r in rows]
+    return js
+
+
+def all_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    """(topic, log time, payload) in order, by rosbags; the mcap reader must agree."""
+    from mcap.reader import make_reader
+
+    ros = [(t, log, data) for t, _, log, data in bags.iter_raw(path)]
+    files = sorted(path.glob('*.mcap'))
+    assert len(files) == 1
+    with open(files[0], 'rb') as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_header().profile == 'ros2'
+        mc = [(ch.topic, m.log_time, bytes(m.data))
+              for _, ch, m in reader.iter_messages(log_time_order=True)]
+    with open(files[0], 'rb') as f:                    # and read as a stream, no index
+        from mcap.stream_reader import StreamReader
+        from mcap.records import Channel, Message
+        chans: dict[int, str] = {}
+        streamed = []
+        for rec in StreamReader(f).records:
+            if isinstance(rec, Channel):
+                chans[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                streamed.append((chans[rec.channel_id], rec.log_time, bytes(rec.data)))
+    assert mc == ros, 'the mcap reader reads other messages than rosbags'
+    streamed.sort(key=lambda r: r[1])                  # file order, stably by log time
+    assert streamed == ros, 'the file read as a stream gives other messages'
+    return ros
+
+
+def metadata(path: Path) -> dict[str, Any]:
+    meta = yaml.safe_load((path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    for key in ('relative_file_paths',):
+        meta[key] = None
+    for f in meta['files']:
+        f['path'] = None
+    return meta
+
+
+def _js(stamp: int, names=('x_axis',), velocity=(0.001,), effort=(0.5,), position=()) -> bytes:
+    return bags.joint_state(stamp, list(names), velocity=list(velocity), effort=list(effort),
+                            position=list(position))
+
+
+# --------------------------------------------------------------------------- CDR layout
+
+
+@pytest.mark.parametrize('names', [[], ['x_axis'], ['a', 'x_axis'], ['y', 'zz', 'x_axis', 'éé']])
+@pytest.mark.parametrize('npos', [0, 1, 3])
+@pytest.mark.parametrize('nvel', [0, 1, 2, 4])
+def test_joint_state_layout_finds_every_field_the_typestore_reads(names, npos, nvel) -> None:
+    rng = np.random.default_rng(len(names) * 100 + npos * 10 + nvel)
+    pos, vel, eff = rng.normal(size=npos), rng.normal(size=nvel), rng.normal(size=max(nvel - 1, 0))
+    data = bags.joint_state(BASE + 123, names, position=pos, velocity=vel, effort=eff)
+    lay = cdr.joint_state_layout(data)
+    msg = bags.deserialize(data, bags.JOINT_STATE)
+    assert lay.stamp_ns == bags.stamp_ns_of(msg) and lay.size == len(data)
+    assert list(lay.names) == list(msg.name) and lay.frame_id == msg.header.frame_id
+    for (off, n), ref in ((lay.position, msg.position), (lay.velocity, msg.velocity),
+                          (lay.effort, msg.effort)):
+        assert n == len(ref)
+        assert np.frombuffer(data, '<f8', count=n, offset=off).tolist() == list(ref)
+    var = lay.variable()
+    assert var[4:12].all() and var.sum() == 8 + 8 * (npos + nvel + max(nvel - 1, 0))
+
+
+@pytest.mark.parametrize('damage', ['truncated', 'trailing', 'big_endian', 'no_nul', 'bad_utf8',
+                                    'huge_count', 'empty'])
+def test_joint_state_layout_refuses_what_it_does_not_know(damage: str) -> None:
+    good = _js(BASE)
+    bad = {
+        'truncated': good[:-3],
+        'trailing': good + b'\x00' * 8,
+        'big_endian': b'\x00\x00' + good[2:],
+        'no_nul': good[:28] + b'x_axis!' + good[35:],
+        'bad_utf8': good[:28] + b'\xff_axis\x00' + good[35:],
+        'huge_count': good[:20] + struct.pack('<I', 10 ** 6) + good[24:],
+        'empty': b'',
+    }[damage]
+    with pytest.raises(cdr.CdrError):
+        cdr.joint_state_layout(bad)
+
+
+def test_diagnostic_array_is_the_typestores_bytes() -> None:
+    rng = np.random.default_rng(0)
+    alphabet = list('abcxyz_019 é')
+
+    def text() -> str:
+        return ''.join(rng.choice(alphabet, size=int(rng.integers(0, 10))))
+    for _ in range(500):
+        statuses = [(int(rng.integers(0, 4)), text(), text(), text(),
+                     {text(): text() for _ in range(int(rng.integers(0, 5)))})
+                    for _ in range(int(rng.integers(0, 4)))]
+        stamp = int(rng.integers(1, 2 ** 31)) * 1_000_000_000 + int(rng.integers(0, 10 ** 9))
+        assert cdr.diagnostic_array(stamp, statuses) == bags.diagnostic_array(stamp, statuses)
+
+
+# --------------------------------------------------------------------------- reading in bulk
+
+
+def _dirty_payloads() -> list[bytes]:
+    """Every kind of joint_states message the reader has to tell apart."""
+    s = [BASE + k * T_NS for k in range(40)]
+    good = _js(s[0])
+    msgs = [_js(s[k], velocity=[0.001 * k], effort=[0.1 * k]) for k in range(12)]
+    msgs += [
+        _js(s[12], names=['other']),
+        _js(s[13], velocity=[], effort=[1.0]),
+        _js(s[14], velocity=[0.1], effort=[]),
+        _js(s[15])[:10],                                            # truncated
+        _js(s[16], names=['y', 'x_axis'], velocity=[9.0, 0.003], effort=[9.0, 1.5]),
+        _js(s[17], velocity=[math.nan], effort=[1.0]),
+        _js(s[18], velocity=[0.2], effort=[math.inf]),
+        _js(s[19]) + b'\x00' * 8,                                   # trailing bytes
+        good[:17] + b'\x07' + good[18:],                            # non-zero padding byte
+        b'\x00\x00' + good[2:],                                     # big-endian header
+        _js(s[20], position=[1.0, 2.0]),
+        _js(s[21], names=['x_axis', 'x_axis'], velocity=[0.5, 0.6], effort=[0.7, 0.8]),
+        bytes(_js(s[22])[:4]) + struct.pack('<iI', -5, 7) + _js(s[22])[12:],   # sec < 0
+        _js(s[23], names=['é', 'x_axis'], velocity=[0.1, 0.2], effort=[0.3, 0.4]),
+        b'',
+        _js(s[24], names=[]),
+    ]
+    msgs += [_js(s[25 + k], velocity=[0.01 * k], effort=[-0.1 * k]) for k in range(15)]
+    return msgs
+
+
+def test_the_bulk_parser_reads_every_message_as_the_typestore_does() -> None:
+    msgs = _dirty_payloads() * 3
+    parser = cdr.JointStateParser('x_axis', bags._joint_fallback('x_axis'))
+    lengths = np.array([len(m) for m in msgs], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    res = parser.parse(cdr.as_uint8(b''.join(msgs)), starts, lengths)
+    for k, data in enumerate(msgs):
+        try:
+            r = bags.joint_sample(bags.deserialize(data, bags.JOINT_STATE), 'x_axis')
+            reason = r.reason
+        except Exception:  # noqa: BLE001
+            reason = 'malformed'
+        assert cdr.REASONS[res.reason[k]] == reason, (k, data)
+        if reason is None:
+            assert res.stamp_ns[k] == r.stamp_ns
+            assert same_floats(res.u[k], r.u) and same_floats(res.velocity[k], r.velocity)
+    assert parser.templated > len(msgs) // 2          # the common kinds went by template
+    assert res.other_names[0][1] == ('other',)
+
+
+def _bag(path: Path, payloads: list[bytes], logs: list[int] | None = None,
+         topic: str = '/joint_states') -> Path:
+    with bags.BagWriter(path) as w:
+        w.add_topic(topic, bags.JOINT_STATE)
+        w.add_topic('/truth/zone', bags.UINT8)
+        for k, data in enumerate(payloads):
+            log = logs[k] if logs is not None else BASE + k * T_NS
+            w.write(topic, log, data)
+            if k % 3 == 0:
+                w.write('/truth/zone', log, bags.uint8(2))
+    return path
+
+
+def test_read_joint_states_reads_a_dirty_bag_as_the_reference(tmp_path: Path) -> None:
+    msgs = _dirty_payloads() * 200                    # several chunks
+    logs = [BASE + k * T_NS for k in range(len(msgs))]
+    logs[50], logs[51] = logs[51], logs[50]           # out of log-time order in a chunk
+    logs[300] = logs[299]                             # equal log times: file order
+    js = assert_reads_like_reference(_bag(tmp_path / 'dirty', msgs, logs))
+    assert js.malformed['malformed'] > 0 and len(js) > 0
+    stream = bags.JointStream(tmp_path / 'dirty', bags.bag_info(tmp_path / 'dirty'),
+                              '/joint_states')
+    assert sum(len(b) for b in stream.blocks()) == len(js) and stream.used_fast
+
+
+def _mcap_file(path: Path, payloads: list[bytes], logs: list[int], **writer_kw: Any) -> Path:
+    """A .mcap file written by the mcap library itself (its own chunking, indexes, CRCs)."""
+    from mcap.writer import Writer
+
+    msgdef, _ = bags.typestore().generate_msgdef(bags.JOINT_STATE, ros_version=2)
+    with open(path, 'wb') as f:
+        w = Writer(f, **writer_kw)
+        w.start(profile='ros2', library='test')
+        sid = w.register_schema(bags.JOINT_STATE, 'ros2msg', msgdef.encode())
+        cid = w.register_channel('/joint_states', 'cdr', sid)
+        for seq, (log, data) in enumerate(zip(logs, payloads)):
+            w.add_message(cid, log_time=log, data=data, publish_time=log, sequence=seq)
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize('kind', ['zstd', 'lz4', 'none', 'overlapping', 'no_index',
+                                  'not_chunked', 'small_chunks'])
+def test_mcap_files_of_other_writers_read_as_the_reference(tmp_path: Path, kind: str) -> None:
+    from mcap.writer import CompressionType, IndexType
+
+    msgs = _dirty_payloads() * 40
+    logs = [BASE + k * T_NS for k in range(len(msgs))]
+    kw: dict[str, Any] = {'chunk_size': 8192}
+    if kind == 'lz4':
+        kw['compression'] = CompressionType.LZ4
+    elif kind == 'none':
+        kw['compression'] = CompressionType.NONE
+    elif kind == 'overlapping':               # later chunks reach back in time
+        half = len(logs) // 2
+        logs = logs[:half] + [t - T_NS * half // 2 + 1 for t in logs[half:]]
+    elif kind == 'no_index':
+        kw['index_types'] = IndexType.NONE
+    elif kind == 'not_chunked':
+        kw['use_chunking'] = False
+    elif kind == 'small_chunks':
+        kw['chunk_size'] = 200
+    path = _mcap_file(tmp_path / f'{kind}.mcap', msgs, logs, **kw)
+    try:
+        reference_read(path)
+    except bags.BagError:
+        pytest.skip('rosbags itself cannot read it')
+    rows, _, total = reference_read(path)
+    if total == 0:                            # rosbags reads no message of it: nor do we
+        with pytest.raises(bags.BagError, match='has no messages'):
+            bags.read_joint_states(path)
+        return
+    assert_reads_like_reference(path)
+    stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
+    try:
+        list(stream.blocks())
+        used = stream.used_fast
+    except bags._FastReadUnsupported:
+        used = False
+    assert used == (kind in ('zstd', 'lz4', 'none', 'small_chunks')), kind
+
+
+def test_the_fast_reader_declines_a_chunk_with_an_unindexed_message(tmp_path: Path) -> None:
+    """A message index that leaves a message out: rosbags reads the message, so must we."""
+    path = _bag(tmp_path / 'b', [_js(BASE + k * T_NS, velocity=[0.01 * k]) for k in range(50)])
+    mcap = next(path.glob('*.mcap'))
+    data = bytearray(mcap.read_bytes())
+    from mcap.reader import make_reader
+    with open(mcap, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    ci = summary.chunk_indexes[0]
+    cid = next(c.id for c in summary.channels.values() if c.topic == '/joint_states')
+    at = ci.message_index_offsets[cid]
+    (nbytes,) = struct.unpack_from('<I', data, at + 11)
+    # drop the last entry: shift the length, keep the record size (the entry stays as padding)
+    struct.pack_into('<I', data, at + 11, nbytes - 16)
+    struct.pack_into('<Q', data, at + 1, struct.unpack_from('<Q', data, at + 1)[0])
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(bags._FastReadUnsupported, match='missing from the index'):
+        list(bags._mcap_payloads(path, '/joint_states'))
+    stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
+    assert sum(len(b) for b in stream.blocks()) == 50 and not stream.used_fast
+    assert_reads_like_reference(path)
+
+
+def test_a_refusal_half_way_through_reads_and_estimates_the_bag_again_through_rosbags(
+        tmp_path: Path) -> None:
+    N = 3000
+    path = mcap = _mcap_file(tmp_path / 'b.mcap', [
+        _js(BASE + k * T_NS, velocity=[1e-4 * k], effort=[0.01 * k]) for k in range(N)],
+        [BASE + k * T_NS for k in range(N)], chunk_size=60_000)
+    data = bytearray(mcap.read_bytes())
+    from mcap.reader import make_reader
+    with open(mcap, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    assert len(summary.chunk_indexes) > 3
+    cid = next(c.id for c in summary.channels.values() if c.topic == '/joint_states')
+    at = summary.chunk_indexes[2].message_index_offsets[cid]
+    (nbytes,) = struct.unpack_from('<I', data, at + 11)
+    struct.pack_into('<I', data, at + 11, nbytes - 16)          # one message left out
+    mcap.write_bytes(bytes(data))
+    given = 0
+    with pytest.raises(bags._FastReadUnsupported):
+        for item in bags._mcap_payloads(path, '/joint_states'):
+            given += 1
+    assert given == 2
+    stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
+    with pytest.raises(bags._FastReadUnsupported):
+        list(stream.blocks())
+    assert len(assert_reads_like_reference(path)) == N
+    _estimate_both(path, tmp_path, 'again', filters=['mkf'])
+
+
+# --------------------------------------------------------------------------- whole-sequence pipeline
+
+
+def _dirty_samples(N: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    stamps = BASE + T_NS * np.arange(N)
+    u = rng.normal(size=N)
+    v = rng.normal(scale=0.01, size=N)
+    for k in rng.choice(np.arange(20, N - 20), size=N // 150, replace=False):
+        kind = int(rng.integers(0, 9))
+        if kind == 0:
+            stamps[k] = stamps[k - 1]                     # duplicate
+        elif kind == 1:
+            stamps[k] = stamps[k - 5]                     # old
+        elif kind == 2:
+            stamps[k:] += T_NS * int(rng.integers(1, 5))  # a gap
+        elif kind == 3:
+            stamps[k:] += T_NS * 2000                     # a silence: reset
+        elif kind == 4:
+            u[k] = np.nan
+        elif kind == 5:
+            v[k] = np.inf
+        elif kind == 6:
+            v[k], v[k + 1] = 1.7e305, -1.7e305            # overflow: unhealthy, reset
+        elif kind == 7:
+            stamps[k] = stamps[k - 1] + T_NS // 2 + 1     # early but later
+        else:
+            stamps[k] = 0                                 # zero stamp
+    return stamps, u, v
+
+
+def _per_sample(pipe: EstimationPipeline, stamps: np.ndarray, u: np.ndarray, v: np.ndarray,
+                snaps: set[int]) -> tuple[list[tuple[int, Any]], list[Any]]:
+    outs, taken = [], []
+    for k, (s, uu, vv) in enumerate(zip(stamps.tolist(), u.tolist(), v.tolist())):
+        o = pipe.process(s, uu, vv)
+        if o is not None:
+            outs.append((k, o))
+        if k in snaps:
+            taken.append(pipe.counters())
+    return outs, taken
+
+
+def _compare_pipelines(filter_: str, stamps: np.ndarray, u: np.ndarray, v: np.ndarray,
+                       block: int) -> EstimationPipeline:
+    model = load_model('xaxis')
+    cfg = PipelineConfig(filter=filter_, filter_config=FilterConfig(Q=1e-4, R=1e-3))
+    a, b = EstimationPipeline(model, cfg), EstimationPipeline(model, cfg)
+    N = stamps.size
+    snaps = set(range(37, N, 50))
+    outs, taken = _per_sample(a, stamps, u, v, snaps)
+    got = []
+    got_snaps = []
+    for i in range(0, N, block):
+        sl = slice(i, i + block)
+        bt = b.process_many(stamps[sl], u[sl], v[sl], snapshots=[s - i for s in snaps
+                                                                 if i <= s < i + block])
+        got.append((bt.index + i, bt))
+        got_snaps += bt.snapshots
+    idx = np.concatenate([ix for ix, _ in got])
+    assert idx.tolist() == [k for k, _ in outs]
+
+    def cat(f: str) -> np.ndarray:
+        return np.concatenate([getattr(bt, f) for _, bt in got])
+    for field, get in (('x', lambda r: r.x), ('P', lambda r: r.P), ('v', lambda r: r.v),
+                       ('innovation', lambda r: r.innovation),
+                       ('innovation_var', lambda r: r.innovation_var)):
+        exp = np.array([get(o.result) for _, o in outs])
+        # identical arithmetic: equal bit for bit (well within the 1e-12 asked)
+        assert same_floats(cat(field), exp), field
+    assert cat('zone').tolist() == [o.result.zone for _, o in outs]
+    assert cat('updated').tolist() == [o.result.updated for _, o in outs]
+    assert [BATCH_REJECTED[r] for r in cat('rejected')] == [o.rejected for _, o in outs]
+    assert got_snaps == taken
+    assert b.counters() == a.counters()
+    assert (b.last_stamp_ns, b.last_u) == (a.last_stamp_ns, a.last_u)
+    est_a, est_b = a.estimator, b.estimator
+    if hasattr(est_a, 'P'):
+        assert same_floats(est_a.x, est_b.x) and same_floats(est_a.P, est_b.P)
+        assert (est_a.o_prev, est_a.v_prev, est_a.k) == (est_b.o_prev, est_b.v_prev, est_b.k)
+    return a
+
+
+@pytest.mark.parametrize('filter_', ['mkf', 'mkf_paper', 'kf', 'mkf_aug'])
+@pytest.mark.parametrize('dirty', [False, True])
+def test_process_many_is_process_per_sample(filter_: str, dirty: bool) -> None:
+    N = 3000
+    stamps, u, v = _dirty_samples(N, seed=7)
+    if not dirty:
+        stamps, u, v = BASE + T_NS * np.arange(N), np.sin(np.arange(N) * 0.05), np.cos(
+            np.arange(N) * 0.03) * 0.01
+    with np.errstate(all='ignore'):
+        pipe = _compare_pipelines(filter_, stamps, u, v, block=700)
+    if dirty and filter_ != 'mkf_paper':
+        assert pipe.resets >= 2 and pipe.gaps >= 2 and pipe.rejected['unhealthy'] >= 1
+        assert {'duplicate_stamp', 'old_stamp', 'bad_voltage', 'bad_velocity'} <= set(pipe.rejected)
+
+
+def test_process_many_with_the_compiled_loop_is_process_per_sample() -> None:
+    if not fast.have_numba():
+        pytest.skip('numba not installed')
+    stamps, u, v = _dirty_samples(30_000, seed=11)
+    with np.errstate(all='ignore'):
+        _compare_pipelines('mkf', stamps, u, v, block=25_000)   # ≥ NUMBA_MIN_SAMPLES per run
+
+
+# --------------------------------------------------------------------------- estimate bags
+
+
+def _joint_bag(path: Path, stamps: np.ndarray, u: np.ndarray, v: np.ndarray,
+               logs: np.ndarray | None = None, truth: bool = False) -> Path:
+    """A joint_states bag written in bulk (the estimate path's own writer)."""
+    tpl = cdr.PayloadTemplate(_js(0, velocity=[0.0], effort=[0.0]), {})
+    lay = cdr.joint_state_layout(tpl.data)
+    tpl = cdr.PayloadTemplate(tpl.data, {'sec': (4, '<i4', 1), 'nanosec': (8, '<u4', 1),
+                                         'vel': (lay.velocity[0], '<f8', 1),
+                                         'eff': (lay.effort[0], '<f8', 1)})
+    logs = stamps if logs is None else logs
+    with bags.BagWriter(path, bulk=True) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        rows = cdr.RecordRows([(w._conns['/joint_states'].id, tpl)])
+        chunk = 4000                  # ≈ 0.4 MB: chunks like a recorded bag's
+        for a in range(0, stamps.size, chunk):
+            sl = slice(a, a + chunk)
+            r = rows.empty(stamps[sl].size)
+            rows.set_log_time(r, logs[sl])
+            rows.set_stamp(r, 0, stamps[sl])
+            rows.field(r, 0, 'vel')[:, 0] = v[sl]
+            rows.field(r, 0, 'eff')[:, 0] = u[sl]
+            w.write_chunk(r.tobytes(), {'/joint_states': (
+                np.asarray(logs[sl], dtype=np.int64),
+                np.arange(r.shape[0], dtype=np.int64) * rows.width)})
+    return path
+
+
+def test_the_bulk_joint_states_writer_writes_what_the_serialiser_does(tmp_path: Path) -> None:
+    stamps, u, v = _dirty_samples(500, seed=3)
+    path = _joint_bag(tmp_path / 'j', np.abs(stamps) + 1, u, v, logs=BASE + T_NS * np.arange(500))
+    msgs = all_messages(path)
+    assert [d for _, _, d in msgs] == [_js(int(s), velocity=[float(b)], effort=[float(a)])
+                                       for s, a, b in zip(np.abs(stamps) + 1, u, v)]
+    assert metadata(path)['message_count'] == 500
+
+
+def _estimate_both(src: Path, tmp_path: Path, name: str, **kw: Any) -> tuple[Any, Any]:
+    """The bulk estimate (serial and with the forked pipelines) and the per-message one:
+    every output message the same, metadata and counters too."""
+    model = kw.pop('model', None) or load_model('xaxis')
+    ref = bags.estimate_bag(src, tmp_path / f'{name}_ref', model=model, bulk=False, **kw)
+    want = all_messages(tmp_path / f'{name}_ref')
+    for parallel in (False, True):
+        out = tmp_path / f'{name}_{parallel}'
+        got = bags.estimate_bag(src, out, model=model, parallel=parallel, **kw)
+        msgs = all_messages(out)
+        assert len(msgs) == len(want)
+        for k, (m, w) in enumerate(zip(msgs, want)):
+            assert m == w, (k, m[:2], w[:2])
+        assert metadata(out) == metadata(tmp_path / f'{name}_ref')
+        assert got.counts == ref.counts
+        for ns, pipe in ref.pipelines.items():
+            assert got.pipelines[ns].counters() == pipe.counters()
+        assert len(got.joint) == len(ref.joint) and got.joint.malformed == ref.joint.malformed
+        assert got.joint.messages == ref.joint.messages
+    return got, ref
+
+
+def test_estimate_writes_the_reference_messages_for_an_experiment(tmp_path: Path) -> None:
+    src = tmp_path / 'exp'
+    bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=2500)
+    got, _ = _estimate_both(src, tmp_path, 'exp', filters=['mkf'])
+    assert got.counts['/estimator/state'] == 2500 and got.counts['/diagnostics'] == 50
+
+
+def test_estimate_writes_the_reference_messages_for_dirty_input(tmp_path: Path) -> None:
+    stamps, u, v = _dirty_samples(2500, seed=5)
+    src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(2500))
+    with np.errstate(all='ignore'):
+        got, ref = _estimate_both(src, tmp_path, 'dirty',
+                                  filters=['mkf_paper', 'mkf', 'kf', 'mkf_aug'],
+                                  diagnostics_period=0.7)
+    pipe = ref.pipelines['mkf']
+    assert pipe.resets >= 2 and pipe.rejected['unhealthy'] >= 1 and pipe.rejected['zero_stamp']
+
+
+def test_estimate_with_numbas_loop_writes_the_reference_messages(tmp_path: Path,
+                                                                 monkeypatch: Any) -> None:
+    if not fast.have_numba():
+        pytest.skip('numba not installed')
+    monkeypatch.setattr(bags, 'NUMBA_BAG_STEPS', 0)    # numba's loop however short the bag
+    monkeypatch.setattr(fast, 'NUMBA_MIN_SAMPLES', 100)
+    stamps, u, v = _dirty_samples(3000, seed=8)
+    src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(3000))
+    with np.errstate(all='ignore'):
+        _estimate_both(src, tmp_path, 'numba', filters=['mkf', 'kf'])
+
+
+def test_estimate_of_a_dirty_bag_through_rosbags_and_without_diagnostics(tmp_path: Path) -> None:
+    msgs = _dirty_payloads() * 30
+    src = _bag(tmp_path / 'dirty', msgs)
+    _estimate_both(src, tmp_path, 'd0', filters=['mkf'], diagnostics_period=0.0)
+    mcap = _mcap_file(tmp_path / 'over.mcap', msgs,
+                      [BASE + (k % 400) * T_NS for k in range(len(msgs))], chunk_size=4096)
+    _estimate_both(mcap, tmp_path, 'over', filters=['kf', 'mkf'])   # overlapping: via rosbags
+
+
+def test_estimate_errors_leave_nothing(tmp_path: Path) -> None:
+    src = _bag(tmp_path / 'bad', [_js(BASE + k * T_NS, names=['y']) for k in range(30)])
+    for bulk in (True, False):
+        with pytest.raises(bags.BagError, match="no /joint_states message has joint 'x_axis'"):
+            bags.estimate_bag(src, tmp_path / 'out', model=load_model('xaxis'), bulk=bulk)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['bad']
+
+
+def test_output_chunks_are_about_a_mebibyte_and_metadata_counts_every_message(tmp_path: Path
+                                                                             ) -> None:
+    from mcap.reader import make_reader
+
+    N = 30_000
+    src = _joint_bag(tmp_path / 'long', BASE + T_NS * np.arange(N), np.sin(np.arange(N) * 0.01),
+                     0.001 * np.cos(np.arange(N) * 0.02))
+    out = tmp_path / 'est'
+    summary = bags.estimate_bag(src, out, model=load_model('xaxis'), filters=['mkf', 'kf'])
+    meta = yaml.safe_load((out / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    counts = {t['topic_metadata']['name']: t['message_count'] for t in meta['topics_with_message_count']}
+    assert counts == summary.counts and sum(counts.values()) == meta['message_count'] == 10 * N + N // 50
+    assert meta['starting_time']['nanoseconds_since_epoch'] == BASE
+    assert meta['duration']['nanoseconds'] == (N - 1) * T_NS
+    with open(next(out.glob('*.mcap')), 'rb') as f:
+        s = make_reader(f).get_summary()
+    sizes = [c.uncompressed_size for c in s.chunk_indexes]
+    # rows up to CHUNK_BYTES, plus the /diagnostics records among them
+    assert max(sizes) <= 1.02 * bags.CHUNK_BYTES and {c.compression for c in s.chunk_indexes} == {'zstd'}
+    assert s.statistics.message_count == meta['message_count']
+
+
+_RSS = (
+    'import resource, sys\n'
+    'from pathlib import Path\n'
+    'from sandwich_estimator import bags\n'
+    'from sandwich_estimator.model import load_model\n'
+    'bags.estimate_bag(Path(sys.argv[1]), Path(sys.argv[2]), model=load_model("xaxis"),\n'
+    '                  parallel=sys.argv[3] == "1", overwrite=True)\n'
+    'me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n'
+    'kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss\n'
+    'print(me, kids)\n')
+
+
+def _peak_rss_kb(src: Path, out: Path, parallel: bool) -> tuple[int, int]:
+    """Peak RSS (kB) of ``estimate_bag`` in a fresh process, and of its pipeline process."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, '-c', _RSS, str(src), str(out), str(int(parallel))],
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr
+    me, kids = proc.stdout.split()
+    return int(me), int(kids)
+
+
+def test_estimate_memory_does_not_grow_with_the_bag(tmp_path: Path) -> None:
+    def bag(name: str, N: int) -> Path:
+        k = np.arange(N)
+        return _joint_bag(tmp_path / name, BASE + T_NS * k, np.sin(k * 0.01), 0.001 * np.cos(k * 0.02))
+    short, long_ = bag('short', 30_000), bag('long', 240_000)
+    for parallel in (False, True):
+        s_me, s_kid = _peak_rss_kb(short, tmp_path / 'o1', parallel)
+        l_me, l_kid = _peak_rss_kb(long_, tmp_path / 'o2', parallel)
+        print(f'peak RSS (parallel={parallel}): {s_me / 1024:.0f} MB / child {s_kid / 1024:.0f} MB'
+              f' (30 k samples), {l_me / 1024:.0f} MB / child {l_kid / 1024:.0f} MB (240 k)')
+        # 8× the samples: the same working set (a block, a few chunks), not 8× of anything
+        assert l_me < s_me + 6 * 1024, (s_me, l_me)
+        if parallel:
+            assert l_kid < s_kid + 6 * 1024, (s_kid, l_kid)
+
+
+def test_estimate_runs_the_pipelines_in_a_process_for_long_bags_only(tmp_path: Path,
+                                                                    monkeypatch: Any) -> None:
+    started = []
+    original = bags._PipelineRunner.__init__
+
+    def spy(self: Any, pipes: Any, parallel: bool, ahead: int = 3, **kw: Any) -> None:
+        started.append(parallel)
+        original(self, pipes, parallel, ahead, **kw)
+    monkeypatch.setattr(bags._PipelineRunner, '__init__', spy)
+    monkeypatch.setattr(bags, 'PARALLEL_MIN_SAMPLES', 1000)
+    src = tmp_path / 'exp'
+    bags.write_experiment(src, bags.SCENARIOS['paper_sim'], samples=1200)
+    bags.estimate_bag(src, tmp_path / 'o', model=bags.bag_info(src).model())
+    bags.write_experiment(src, bags.SCENARIOS['paper_sim'], samples=900)
+    bags.estimate_bag(src, tmp_path / 'o2', model=bags.bag_info(src).model())
+    assert started == [bags._parallel_default(1200), False]
+
+
+def test_bulk_writer_takes_single_messages_too(tmp_path: Path) -> None:
+    path = tmp_path / 'b'
+    with bags.BagWriter(path, bulk=True, custom_data={'k': 'v'}) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        w.add_topic('/truth/zone', bags.UINT8)
+        for k in range(3000):
+            w.write('/joint_states', BASE + k * T_NS, _js(BASE + k * T_NS))
+            if k % 2 == 0:
+                w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
+    ref = tmp_path / 'r'
+    with bags.BagWriter(ref, custom_data={'k': 'v'}) as w:
+        w.add_topic('/joint_states', bags.JOINT_STATE)
+        w.add_topic('/truth/zone', bags.UINT8)
+        for k in range(3000):
+            w.write('/joint_states', BASE + k * T_NS, _js(BASE + k * T_NS))
+            if k % 2 == 0:
+                w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
+    assert all_messages(path) == all_messages(ref)
+    assert metadata(path) == metadata(ref)
