@@ -37,11 +37,13 @@ class PipelineConfig:
     as lost samples, filled with predict steps holding the last input (at most
     ``max_fill`` of them; a longer silence re-initialises the filter at the next sample).
 
-    nis_gate: the innovation gate, a threshold on ν²/S (χ²₁: 8.81 rejects 0.3 % of good
-    samples); a sample above it is an ``outlier``, taken as predict-only.  None or 0: no gate
-    (the default).  gate_limit: after this many outliers in a row the filter, not the data,
-    is taken to be wrong: P[k|k−1] is inflated so that the sample's ν²/S equals the gate and
-    the sample is used (counted in ``inflations``), instead of locking out for good.
+    nis_gate: the innovation gate, a threshold on ν²/S (χ²₁ 99.7 %: 8.81 rejects 0.3 % of
+    good samples for a consistent filter: ``mkf_aug``, ``imm``; the ``mkf``, whose NIS
+    averages 1.47, loses 2.6–3.6 % of its good samples to it); a sample above it is an
+    ``outlier``, taken as predict-only.  None or 0: no gate (the default).  gate_limit:
+    after this many outliers in a row the filter, not the data, is taken to be wrong:
+    P[k|k−1] is inflated so that the sample's ν²/S equals the gate and the sample is used
+    (counted in ``inflations``), instead of locking out for good.
     psd_every: every this many steps P[k|k] must pass a Cholesky test of positive
     semi-definiteness (smallest eigenvalue > −1e-12 · max diag P) besides the every-step
     finite and symmetric tests; 0: never.  A failed test re-initialises the filter
