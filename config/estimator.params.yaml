@@ -14,12 +14,13 @@
   ros__parameters:
     model: xaxis            # built-in name (xaxis, paper_sim) or the path of a model YAML file (read-only)
     joint: x_axis           # the joint picked by name from joint_states (read-only)
-    filter: mkf             # mkf | mkf_paper | kf (read-only); kf has no zone and publishes ~/zone 0
+    filter: imm             # imm (default: most accurate that keeps up, ~0.4 ms/sample) | mkf | mkf_paper | kf | mkf_aug | pf (read-only)
+                            # imm and pf also publish ~/zone_probabilities; kf has no zone and publishes ~/zone 0
     q: 0.0                  # filter process noise Q = q·I; 0: the model's noise.Q (read-only)
     r: 0.0                  # filter measurement noise R, model units²; 0: the model's noise.R (read-only)
     gap_factor: 1.5         # a stamp step above 1.5 sample times counts as lost samples
     max_fill: 1000          # at most this many predict steps fill a gap, else re-initialise
     qos: reliable           # reliable | sensor_data (best effort, for sensor-data publishers; read-only)
-    qos_depth: 100          # history depth of the reliable subscription and of the outputs (read-only)
+    qos_depth: 1000         # history depth of the reliable subscription and of the outputs (read-only)
     diagnostics_period: 1.0 # s between /diagnostics messages
     stale_timeout: 2.0      # s without samples before /diagnostics reports STALE

@@ -31,6 +31,7 @@ same sample by their log time: equal in bags written here, nearest in recorded l
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -468,9 +469,17 @@ class JointStream:
 
     def blocks(self) -> Iterator[JointBlock]:
         """The blocks of samples; the fast reader's refusal mid-way raises
-        :class:`_FastReadUnsupported` (callers start again with ``fast=False``)."""
+        :class:`_FastReadUnsupported` (callers start again with ``fast=False``).
+
+        On the fast path the payload templates are checked against the typestore after
+        their block is handed out, when the caller asks for the next (so the first block
+        can go to the pipelines before the typestore is loaded): a disagreement is such a
+        refusal.
+        """
         self._reset()
         if self.fast:
+            self.parser = cdr.JointStateParser(self.joint, _joint_fallback(self.joint),
+                                               defer=True)
             try:
                 source = _mcap_payloads(self.path, self.topic)
                 first = next(source, None)
@@ -478,12 +487,15 @@ class JointStream:
                 source, first = None, None
             if source is not None:
                 self.used_fast = True
-                if first is not None:
-                    yield self._parse(*first)
-                    for item in source:
-                        yield self._parse(*item)
+                items = itertools.chain([first], source) if first is not None else iter(())
+                for item in items:
+                    yield self._parse(*item)
+                    if not self.parser.verify():
+                        msg = 'a payload template disagrees with the typestore'
+                        raise _FastReadUnsupported(msg)
                 return
         self.used_fast = False
+        self.parser = cdr.JointStateParser(self.joint, _joint_fallback(self.joint))
         for item in _rosbags_payloads(self.path, self.topic):
             yield self._parse(*item)
 

@@ -634,14 +634,19 @@ _RSS_WRAPPER = (
     'import resource, sys\n'
     'from sandwich_estimator.cli import main\n'
     'code = main(sys.argv[1:])\n'
-    'sys.stderr.write(f"\\nMAXRSS_KB {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}\\n")\n'
+    'me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n'
+    'kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss\n'
+    'sys.stderr.write(f"\\nMAXRSS_KB {me} {kids}\\n")\n'
     'sys.exit(code)\n')
 
 BAG_ROW = 'sandwich estimate of a 50 Hz bag, 4 topics written'
 
 
 def _estimate_cmd(src: Path, out: Path) -> tuple[float, int | None, str]:
-    """Run ``sandwich estimate`` as its own process: (seconds, max RSS in kB, stderr tail)."""
+    """Run ``sandwich estimate`` as its own process: (seconds, max RSS in kB, stderr tail).
+
+    The RSS is the process's peak plus its children's (the pipeline process that
+    ``estimate`` forks for long bags), an upper bound of the two together."""
     cmd = [sys.executable, '-c', _RSS_WRAPPER, 'estimate', str(src), '--out', str(out),
            '--force', '--quiet']
     t0 = time.perf_counter()
@@ -650,7 +655,7 @@ def _estimate_cmd(src: Path, out: Path) -> tuple[float, int | None, str]:
     rss = None
     for line in proc.stderr.splitlines():
         if line.startswith('MAXRSS_KB '):
-            rss = int(line.split()[1])
+            rss = sum(int(v) for v in line.split()[1:])
     if proc.returncode != 0:
         msg = f'sandwich estimate failed ({proc.returncode}): {proc.stderr.strip()[-400:]}'
         raise RuntimeError(msg)
@@ -882,7 +887,9 @@ def _live_child(opts: dict[str, Any]) -> dict[str, Any]:
     ul = u.tolist()
     logs = tempfile.mkdtemp(prefix='sandwich-bench-live-')
     procs = []
-    for name, cmd in (('estimator', [sys.executable, '-m', 'sandwich_estimator.ros.estimator_node']),
+    # mkf, the filter of the goals (the node's default, imm, costs ~0.4 ms more per sample)
+    for name, cmd in (('estimator', [sys.executable, '-m', 'sandwich_estimator.ros.estimator_node',
+                                     '--ros-args', '-p', 'filter:=mkf']),
                       ('echo', [sys.executable, '-c', ECHO_NODE])):
         err = open(Path(logs) / f'{name}.log', 'w')     # noqa: SIM115 (closed with the process)
         procs.append((name, subprocess.Popen(cmd, stdout=err, stderr=subprocess.STDOUT), err))
@@ -894,14 +901,24 @@ def _live_child(opts: dict[str, Any]) -> dict[str, Any]:
     pub_echo = node.create_publisher(JointState, '/bench/echo_in', qos)
     got: dict[str, list[tuple[int, int]]] = {'estimator': [], 'echo': []}
 
-    def on(kind: str) -> Callable[[Any], None]:
+    def on(kind: str, index: int) -> Callable[[Any], None]:
         box = got[kind]
 
         def cb(msg: Any) -> None:
             box.append((conv.stamp_to_ns(msg.header.stamp), time.time_ns()))
+            # and what else is waiting: one executor round per message would make this
+            # driver, not the node measured, the limit above ~1 k messages/s
+            sub = subs[index]
+            for _ in range(64):
+                with sub.handle:
+                    taken = sub.handle.take_message(JointState, False)
+                if taken is None:
+                    return
+                box.append((conv.stamp_to_ns(taken[0].header.stamp), time.time_ns()))
         return cb
-    subs = [node.create_subscription(JointState, '/estimator/state', on('estimator'), qos),
-            node.create_subscription(JointState, '/bench/echo_out', on('echo'), qos)]
+    subs: list[Any] = []
+    subs += [node.create_subscription(JointState, '/estimator/state', on('estimator', 0), qos),
+             node.create_subscription(JointState, '/bench/echo_out', on('echo', 1), qos)]
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spinner = threading.Thread(target=ex.spin, daemon=True)

@@ -12,9 +12,10 @@ against the rosbags path so it can never give other numbers:
   every message of the same length whose bytes equal the template's outside the stamp and
   the float64 values has the template's structure, so its stamp and values are read by
   column.  A template is used only if the rosbags deserializer reads it to the same names,
-  lengths, stamp and values; any other message goes to that deserializer alone (the
-  ``fallback``), so nothing unexpected is ever mis-parsed: a message that does not decode
-  there is ``malformed``, as before.
+  lengths, stamp and values (checked at once, or — ``defer`` — by :meth:`verify` before
+  the caller goes on, reading again without shortcuts if it fails); any other message
+  goes to that deserializer alone (the ``fallback``), so nothing unexpected is ever
+  mis-parsed: a message that does not decode there is ``malformed``, as before.
 * **Writing.**  :class:`PayloadTemplate` is a message serialised by the rosbags path with
   the offsets of the fields that change per message (stamp, float64 data, a byte);
   :class:`RecordRows` lays out several MCAP Message records (one per topic) per sample as
@@ -178,8 +179,8 @@ Fallback = Callable[[bytes], tuple[str | None, int, float, float, Sequence[str] 
 
 class _Template(NamedTuple):
     reason: int
-    fixed: np.ndarray       #: indices of the bytes that must equal the template's
-    expect: np.ndarray      #: the template's bytes there
+    fixed: list[tuple[int, int]]   #: ranges of the bytes that must equal the template's
+    expect: np.ndarray      #: the template's bytes (all of them; the ranges count)
     vel: int                #: offset of the joint's velocity (−1: none)
     eff: int
     names: tuple[str, ...]
@@ -202,6 +203,12 @@ def gather(buf: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
     return buf[starts[:, None] + np.arange(length)[None, :]]
 
 
+def _ranges(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The [start, end) ranges where ``mask`` is True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def _f8(rows: np.ndarray, off: int) -> np.ndarray:
     return np.ascontiguousarray(rows[:, off:off + 8]).view('<f8').reshape(-1)
 
@@ -209,10 +216,15 @@ def _f8(rows: np.ndarray, off: int) -> np.ndarray:
 class JointStateParser:
     """sensor_msgs/JointState payloads of one joint, a block at a time (see the module doc)."""
 
-    def __init__(self, joint: str, fallback: Fallback) -> None:
+    def __init__(self, joint: str, fallback: Fallback, *, defer: bool = False) -> None:
+        """``defer``: take new templates on the strict parse alone and leave the check
+        against the fallback to :meth:`verify` (whose False the caller must act on: read
+        again without deferring)."""
         self.joint = joint
         self.fallback = fallback
+        self.defer = defer
         self._templates: dict[tuple[int, bytes], _Template | None] = {}   # (size, mask + bytes)
+        self._unverified: list[tuple[JointStateLayout, bytes, _Template]] = []
         self.templated = 0          #: messages read through a template
         self.single = 0             #: messages given to the fallback one by one
 
@@ -228,15 +240,24 @@ class JointStateParser:
         key = (lay.size, np.packbits(var).tobytes() + row[fixed].tobytes())
         if key in self._templates:
             return self._templates[key]
-        tpl = self._check(lay, data, fixed, row[fixed].copy())
+        tpl = self._layout_template(lay, _ranges(~var), np.array(row, dtype=np.uint8))
+        if self.defer:
+            self._unverified.append((lay, data, tpl))
+        elif not self._agrees(lay, data, tpl):
+            tpl = None
         if len(self._templates) > 256:
             self._templates.clear()
         self._templates[key] = tpl
         return tpl
 
-    def _check(self, lay: JointStateLayout, data: bytes, fixed: np.ndarray,
-               expect: np.ndarray) -> _Template | None:
-        """The layout as a template if the fallback reads ``data`` the same way."""
+    def verify(self) -> bool:
+        """Whether the fallback reads every deferred template as the strict parse did."""
+        pending, self._unverified = self._unverified, []
+        return all(self._agrees(lay, data, tpl) for lay, data, tpl in pending)
+
+    def _layout_template(self, lay: JointStateLayout, fixed: list[tuple[int, int]],
+                         expect: np.ndarray) -> _Template:
+        """What the strict parse says of every message with these fixed bytes."""
         names = lay.names
         vel = eff = -1
         if self.joint not in names:
@@ -251,24 +272,28 @@ class JointStateParser:
                 reason = None
                 vel = lay.velocity[0] + 8 * i
                 eff = lay.effort[0] + 8 * i
+        return _Template(_REASON_CODE[reason], fixed, expect, vel, eff, names)
+
+    def _agrees(self, lay: JointStateLayout, data: bytes, tpl: _Template) -> bool:
+        """Whether the fallback reads the template's own payload as the template says."""
         try:
-            ref = self.fallback(data)
+            r_reason, r_stamp, r_u, r_vel, r_names = self.fallback(data)
         except Exception:  # noqa: BLE001 - a template the fallback cannot read is not used
-            return None
-        r_reason, r_stamp, r_u, r_vel, r_names = ref
+            return False
+        reason = REASONS[tpl.reason]
         if r_reason != reason:
-            return None
-        if r_names is not None and tuple(r_names) != names:
-            return None
+            return False
+        if r_names is not None and tuple(r_names) != tpl.names:
+            return False
         if reason in (None, 'no_velocity', 'no_effort') and r_stamp != lay.stamp_ns:
-            return None
+            return False
         if reason is None:
-            (u,) = struct.unpack_from('<d', data, eff)
-            (v,) = struct.unpack_from('<d', data, vel)
+            (u,) = struct.unpack_from('<d', data, tpl.eff)
+            (v,) = struct.unpack_from('<d', data, tpl.vel)
             if struct.pack('<d', u) != struct.pack('<d', r_u) or \
                     struct.pack('<d', v) != struct.pack('<d', r_vel):
-                return None
-        return _Template(_REASON_CODE[reason], fixed, expect, vel, eff, names)
+                return False
+        return True
 
     def parse(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> JointParse:
         """Payloads ``buf[starts[i]:starts[i] + lengths[i]]`` (buf: 1-D uint8), in order."""
@@ -293,10 +318,15 @@ class JointStateParser:
                               reason, stamp, u, vel, other)
                     todo = todo[1:]
                     continue
-                sub = rows[todo]
-                match = np.all(sub[:, tpl.fixed] == tpl.expect[None, :], axis=1)
-                hit = todo[match]
-                sub = sub[match]
+                sub = rows if todo.size == rows.shape[0] else rows[todo]
+                match = np.ones(sub.shape[0], dtype=bool)
+                for a, b in tpl.fixed:
+                    match &= np.all(sub[:, a:b] == tpl.expect[a:b], axis=1)
+                if match.all():
+                    hit = todo
+                else:
+                    hit = todo[match]
+                    sub = sub[match]
                 at = sel[hit]
                 reason[at] = tpl.reason
                 if tpl.reason in (0, _REASON_CODE['no_velocity'], _REASON_CODE['no_effort']):

@@ -248,7 +248,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         topic=args.topic, overwrite=args.force,
         gap_factor=float(params.get('gap_factor', 1.5)), max_fill=int(params.get('max_fill', 1000)),
         diagnostics_period=float(params.get('diagnostics_period', 1.0)),
-        progress=Progress('estimating', enabled=None if not args.quiet else False))
+        progress=Progress('estimating', enabled=None if not args.quiet else False), info=info)
     js = summary.joint
     bad = ', '.join(f'{k} {v}' for k, v in sorted(js.malformed.items())) or 'none'
     print(f'{summary.path}: {len(js)} samples of {js.joint!r} from {js.topic} '

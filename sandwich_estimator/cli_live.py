@@ -4,12 +4,14 @@ Both start DDS, so both first move into a private network namespace that has onl
 (DESIGN §6): they re-run themselves under ``unshare -n`` (root) or ``unshare -rn``, and only
 where neither works fall back to loopback-only discovery with a warning.
 
-- ``demo`` (README command 1): ``simulator_node``, ``estimator_node`` (mkf) and a second
-  ``estimator_node`` named ``estimator_kf`` (the conventional kf) run as separate processes
-  on loopback at real time for ~30 s of the X-axis rig, while this process listens; then it
-  prints the samples, the zone time shares, the RMSE of both filters against the
+- ``demo`` (README command 1): ``simulator_node``, three ``estimator_node`` processes named
+  after their filters (``mkf``, the MKF; ``kf``, the conventional KF it is compared with;
+  ``imm``, the node's default) and a ``recorder_node`` run as separate processes on
+  loopback at real time for ~30 s of the X-axis rig, while this process listens; then it
+  prints the samples, the zone time shares, the RMSE of each filter against the
   simulator's truth, a check that the core on the same samples gives the same estimates,
-  and the latency.
+  the latency, and the bag it recorded (``out/demo_<time>``, or ``--record DIR``) with the
+  commands that evaluate and plot it.
 - ``latency``: ``estimator_node`` in its own process fed at 50 Hz from this one; prints the
   median and p99 of receive ``joint_states`` → publish ``~/state`` (the node's own figure)
   and of the round trip seen from here.
@@ -23,6 +25,7 @@ import json
 import math
 import os
 import random
+import shlex
 import shutil
 import signal
 import socket
@@ -45,6 +48,13 @@ from .model import ZONES, load_model
 
 ESTIMATOR_MODULE = 'sandwich_estimator.ros.estimator_node'
 SIMULATOR_MODULE = 'sandwich_estimator.ros.simulator_node'
+RECORDER_MODULE = 'sandwich_estimator.ros.recorder_node'
+#: the demo's estimators, each an estimator_node named after its filter (the namespaces
+#: ``sandwich estimate --filter mkf --filter kf --filter imm`` writes): the MKF and the
+#: conventional KF of the paper's comparison (issue 3), and the node's default
+DEMO_FILTERS = ('mkf', 'kf', 'imm')
+#: where the demo's bag goes unless --record says otherwise (under the current directory)
+DEMO_OUT = Path('out')
 DISCOVERY_TIMEOUT = 60.0
 #: DESIGN §2, xaxis at Q = 1e-4·I, R = 1e-3 (seeds 0–4, 3000 samples): L2 RMSE / the oracle's
 DESIGN_XAXIS = {'mkf': 1.40, 'kf': 4.95}
@@ -154,6 +164,10 @@ class _Processes:
                 raise LiveError(msg)
         return True
 
+    def stop_one(self, p: Any) -> None:
+        """SIGINT one process now; a bad exit is reported by :meth:`stop` with the others."""
+        p.stop(signal.SIGINT)
+
     def stop(self) -> list[str]:
         problems = []
         for p in reversed(self.procs):
@@ -202,7 +216,44 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument('--seed', type=int, default=1, help='seed of the plant noise (default 1)')
     p.add_argument('--burn-in', type=int, default=200,
                    help='samples dropped from the RMSE (default 200)')
+    p.add_argument('--record', metavar='DIR', default=None,
+                   help='bag directory to record the live topics into (default: '
+                        'out/demo_<date>_<time>; must not exist)')
+    p.add_argument('--no-record', action='store_true', help='record no bag')
     p.add_argument('--json', action='store_true', help='print a JSON object instead of text')
+
+
+def default_record_path(now: float | None = None) -> Path:
+    """``out/demo_<YYYYmmdd>_<HHMMSS>`` (local time), with a suffix if that exists."""
+    stamp = time.strftime('%Y%m%d_%H%M%S', time.localtime(now))
+    path = DEMO_OUT / f'demo_{stamp}'
+    for i in itertools.count(2):
+        if not path.exists():
+            return path
+        path = DEMO_OUT / f'demo_{stamp}_{i}'
+    raise AssertionError('unreachable')
+
+
+def recorded_topics(filters: Sequence[str] = DEMO_FILTERS,
+                    probabilities: Sequence[str] = ('imm',)) -> list[str]:
+    """The live topics of the demo: joint_states, truth/*, each estimator's, /diagnostics."""
+    out = ['/' + t for t in (topics.JOINT_STATES, topics.TRUTH_STATE, topics.TRUTH_ZONE,
+                             topics.TRUTH_BACKLASH)]
+    for f in filters:
+        names = [topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH]
+        if f in probabilities:
+            names.append(topics.EST_ZONE_PROBABILITIES)
+        out += [topics.estimator_topic(f, t) for t in names]
+    out.append(topics.DIAGNOSTICS)
+    return out
+
+
+def demo_commands(bag: Path | str) -> list[str]:
+    """The commands that evaluate and plot a demo bag: it holds the truth as well, and the
+    recorder wrote the model into its metadata."""
+    q = shlex.quote(str(bag))
+    return [f'sandwich evaluate {q} --truth {q}',
+            f'sandwich plot {q} --truth {q} --dir {shlex.quote(str(Path(bag) / "figures"))}']
 
 
 @dataclass
@@ -228,43 +279,79 @@ class DemoResult:
     latency_listener: dict[str, dict[str, float]] = field(default_factory=dict)
     state_names: list[str] = field(default_factory=list)
     n1: int = 0
+    zone_probabilities: dict[str, int] = field(default_factory=dict)  #: messages received
+    #: the recorded bag: path, message count per topic (from its metadata.yaml), commands
+    bag: dict[str, Any] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
 
 
 def run_demo(*, model_name: str, seconds: float, seed: int, burn_in: int, network: str,
-             log: Any = print) -> DemoResult:
-    """Run the demo's processes and listen; the figures (see :func:`format_demo`)."""
+             record: Path | None = None, log: Any = print) -> DemoResult:
+    """Run the demo's processes and listen; the figures (see :func:`format_demo`).
+
+    With ``record``, a ``recorder_node`` process records :func:`recorded_topics` into that
+    bag directory. It is subscribed to every one of them before the first sample (this
+    process starts the simulator once the recorder is seen on every estimator topic, and
+    the simulator waits until the estimators, the recorder and this listener are matched
+    on joint_states and the last two on each truth topic) and stopped with SIGINT, which
+    finishes the bag, after the last estimates arrived here.
+    """
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64, UInt8
+    from std_msgs.msg import Float64, Float64MultiArray, UInt8
 
     model = load_model(model_name)          # a bad model fails here, before any process
     result = DemoResult(model=model.name, seconds=seconds, seed=seed, network=network,
                         domain_id=os.environ.get('ROS_DOMAIN_ID', '0'), burn_in=burn_in,
                         state_names=model.state_names, n1=model.n1)
-    names = {'mkf': topics.DEFAULT_ESTIMATOR, 'kf': f'{topics.DEFAULT_ESTIMATOR}_kf'}
+    names = {f: f for f in DEMO_FILTERS}
+    wanted = recorded_topics(DEMO_FILTERS) if record is not None else []
     with tempfile.TemporaryDirectory(prefix='sandwich-demo-') as tmp, _harness() as h:
         procs = _Processes(Path(tmp))
-        joint = h.collect(JointState, topics.JOINT_STATES)
         truth = h.collect(JointState, topics.TRUTH_STATE)
         truth_zone = h.collect(UInt8, topics.TRUTH_ZONE)
         truth_v = h.collect(Float64, topics.TRUTH_BACKLASH)
         states = {f: h.collect(JointState, topics.estimator_topic(n, topics.EST_STATE))
                   for f, n in names.items()}
         zone = h.collect(UInt8, topics.estimator_topic(names['mkf'], topics.EST_ZONE))
+        probs = h.collect(Float64MultiArray, topics.estimator_topic(
+            names['imm'], topics.EST_ZONE_PROBABILITIES))
         diags = h.collect(DiagnosticArray, topics.DIAGNOSTICS)
+        heard = {c.topic for c in (truth, truth_zone, truth_v, zone, probs, diags,
+                                   *states.values())}
+        recorder = None
+
+        def recorder_on(topic_names: Sequence[str]) -> bool:
+            """The recorder subscribes each topic: seen from here, one subscriber more than
+            this listener and the estimators (on joint_states) account for."""
+            node = h.listener
+            others = {'/' + topics.JOINT_STATES: len(names)}
+            return all(node.count_subscribers(t) >= 1 + others.get(t, 0) + (
+                t.lstrip('/') in heard or t in heard) for t in topic_names)
+
         try:
             t0 = time.monotonic()
+            if record is not None:
+                recorder = procs.start('recorder', _node_cmd(
+                    RECORDER_MODULE, '-p', f'output:={record}', '-p', f'model:={model_name}',
+                    '-p', f'topics:=[{",".join(wanted)}]'))
             for f, n in names.items():
                 procs.start(n, _node_cmd(ESTIMATOR_MODULE, '-r', f'__node:={n}',
                                          '-p', f'filter:={f}', '-p', f'model:={model_name}'))
+            sim_topics = wanted[:4]
             h.spin_until(lambda: procs.check_alive() and all(
-                c.subscription.get_publisher_count() >= 1 for c in states.values()),
-                timeout_sec=DISCOVERY_TIMEOUT, what='the estimators')
-            # the two estimators and this listener subscribe joint_states
+                c.subscription.get_publisher_count() >= 1 for c in states.values())
+                and recorder_on([t for t in wanted if t not in sim_topics]),
+                timeout_sec=DISCOVERY_TIMEOUT, what='the estimators (and the recorder)')
+            # the estimators, the recorder and this listener subscribe joint_states
+            subscribers = len(names) + 1 + (record is not None)
             procs.start('simulator', _node_cmd(
                 SIMULATOR_MODULE, '-p', f'model:={model_name}', '-p', f'seed:={seed}',
-                '-p', 'wait_for_subscribers:=3'))
+                '-p', f'wait_for_subscribers:={subscribers}',
+                '-p', f'wait_for_truth_subscribers:={1 + (record is not None)}'))
+            h.spin_until(lambda: procs.check_alive() and recorder_on(sim_topics),
+                         timeout_sec=DISCOVERY_TIMEOUT, what='the simulator (and the recorder)')
+            joint = h.collect(JointState, topics.JOINT_STATES)     # the last subscriber
             h.spin_until(lambda: procs.check_alive() and len(joint) > 0,
                          timeout_sec=DISCOVERY_TIMEOUT, what='the first sample')
             log(f'  nodes up and connected after {time.monotonic() - t0:.1f} s; '
@@ -276,30 +363,55 @@ def run_demo(*, model_name: str, seconds: float, seed: int, burn_in: int, networ
                     timeout_sec=seconds + 10.0, what='the run')
                 if report < seconds:
                     log(f'  {report:4.0f} s: {len(joint)} samples')
+            stop_ns = time.monotonic_ns()
             procs.procs[-1].stop(signal.SIGINT)      # the simulator first: no new samples
-            h.settle([joint, truth, truth_zone, truth_v, zone, *states.values()])
+            h.settle([joint, truth, truth_zone, truth_v, zone, probs, *states.values()])
             # one more /diagnostics from each estimator, with the final counts
             n_diag = len(diags)
-            h.spin_until(lambda: len(diags) >= n_diag + 2, timeout_sec=3.0,
+            h.spin_until(lambda: len(diags) >= n_diag + len(names), timeout_sec=3.0,
                          what='/diagnostics')
+            if recorder is not None:                 # SIGINT finishes the bag
+                procs.stop_one(recorder)
         finally:
             result.problems = procs.stop()
         _demo_figures(result, model, joint, truth, truth_zone, truth_v, zone, states, diags,
-                      names)
+                      names, stop_ns)
+        result.zone_probabilities = {'imm': len(probs)}
+    if record is not None:
+        result.bag = _recorded(record, result.problems)
     return result
+
+
+def _recorded(path: Path, problems: list[str]) -> dict[str, Any]:
+    """What the recorder left: the path, message counts per topic from metadata.yaml."""
+    from . import bags
+
+    out: dict[str, Any] = {'path': str(path)}
+    try:
+        info = bags.bag_info(path)
+    except SandwichError as err:
+        problems.append(f'recorder: no bag at {path}: {err}')
+        return out
+    out['counts'] = {t: e.count for t, e in sorted(info.topics.items())}
+    out['messages'] = info.message_count
+    out['commands'] = demo_commands(path)
+    return out
 
 
 def _demo_figures(result: DemoResult, model: Any, joint: Any, truth: Any, truth_zone: Any,
                   truth_v: Any, zone: Any, states: dict[str, Any], diags: Any,
-                  names: dict[str, str]) -> None:
+                  names: dict[str, str], stop_ns: int) -> None:
     from .filters import make_estimator
     from .pipeline import EstimationPipeline, PipelineConfig
     from .ros import conversions as conv
 
     result.samples = len(joint)
-    if len(joint) > 1:
-        span = (joint.arrivals_ns[-1] - joint.arrivals_ns[0]) / 1e9
-        result.rate_hz = (len(joint) - 1) / span if span > 0 else math.nan
+    # the rate over what arrived while this process listened at real time (what it takes
+    # after it asked the simulator to stop arrives as late as the stop took)
+    running = [t for t in joint.arrivals_ns if t <= stop_ns]
+    if len(running) > 1:
+        span = (running[-1] - running[0]) / 1e9
+        result.rate_hz = (len(running) - 1) / span if span > 0 else math.nan
     parsed = [conv.parse_joint_state(m, topics.DEFAULT_JOINT) for m in joint.messages]
     samples = [s for s in parsed if isinstance(s, conv.JointSample)]
     joint_arrival = {conv.stamp_to_ns(m.header.stamp): t
@@ -392,6 +504,11 @@ def format_demo(r: DemoResult) -> str:
                    f'{DESIGN_XAXIS["mkf"]:.2f} = {DESIGN_XAXIS["kf"] / DESIGN_XAXIS["mkf"]:.2f} '
                    'at the model\'s noise)')
         lines.append(f'  L2 RMS kf / mkf: {ratio:.2f}{ref}')
+    if 'imm' in r.l2 and 'mkf' in r.l2:
+        lines.append(f'  L2 RMS mkf / imm: {r.l2["mkf"] / r.l2["imm"]:.2f}, kf / imm: '
+                     f'{r.l2["kf"] / r.l2["imm"]:.2f}   (imm: the estimator node\'s default)'
+                     if 'kf' in r.l2 else
+                     f'  L2 RMS mkf / imm: {r.l2["mkf"] / r.l2["imm"]:.2f}')
     if r.offline_max_diff:
         lines.append('  live = offline: max |x̂ live − x̂ of the core on the same samples| = '
                      + ', '.join(f'{v:.3g} ({f})' for f, v in r.offline_max_diff.items()))
@@ -402,6 +519,15 @@ def format_demo(r: DemoResult) -> str:
                      f'p50 {n["p50"]:.3f} ms, p99 {n["p99"]:.3f} ms;  at this listener (~/state arrival '
                      f'− joint_states arrival): '
                      f'p50 {e["p50"]:.3f} ms, p99 {e["p99"]:.3f} ms')
+    if r.bag.get('counts'):
+        counts = r.bag['counts']
+        per = ', '.join(f'{t} {n}' for t, n in counts.items()
+                        if t.endswith(('/joint_states', '/state', '/zone_probabilities',
+                                       '/diagnostics')))
+        head = (f'bag           {r.bag["path"]}: {r.bag["messages"]} messages on '
+                f'{len(counts)} topics ({per}, …)')
+        lines += ['', head, '  evaluate and plot it:']
+        lines += [f'    {c}' for c in r.bag['commands']]
     for problem in r.problems:
         lines.append(f'WARNING: {problem}')
     return '\n'.join(lines)
@@ -411,23 +537,35 @@ def _int(v: float) -> str:
     return '?' if math.isnan(v) else str(int(v))
 
 
-@command('demo', 'Simulator, MKF and conventional KF estimators live on loopback for ~30 s: '
-         'samples, zone shares, RMSE, latency', _demo_args)
+@command('demo', 'Simulator and MKF, conventional KF and imm estimators live on loopback for '
+         '~30 s, recorded into a bag: samples, zone shares, RMSE, latency', _demo_args)
 def cmd_demo(args: argparse.Namespace) -> int:
     if args.seconds <= 0 or not math.isfinite(args.seconds):
         raise ConfigError(f'--seconds: expected a number > 0, found {args.seconds}')
     if args.burn_in < 0:
         raise ConfigError(f'--burn-in: expected an integer ≥ 0, found {args.burn_in}')
+    if args.no_record and args.record:
+        raise ConfigError('--record and --no-record: give one of them')
     load_model(args.model)                  # fail early, before the namespace
+    record: Path | None = None
+    if not args.no_record:
+        record = Path(args.record) if args.record else default_record_path()
+        if record.exists():
+            raise ConfigError(f'--record: {record} already exists (the recorder never '
+                              'overwrites a bag)')
     argv = ['demo', '--seconds', repr(args.seconds), '--model', args.model,
-            '--seed', str(args.seed), '--burn-in', str(args.burn_in)]
+            '--seed', str(args.seed), '--burn-in', str(args.burn_in),
+            *(['--no-record'] if record is None else ['--record', str(record)])]
     network = ensure_private_network(argv + (['--json'] if args.json else []))
     log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
-    log(f'sandwich demo: model {args.model}, seed {args.seed}, simulator + estimator (mkf) + '
-        f'estimator_kf (kf) as processes; {network}, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}')
+    log(f'sandwich demo: model {args.model}, seed {args.seed}; simulator, estimators '
+        f'{", ".join(DEMO_FILTERS)}' + ('' if record is None else f' and a recorder ({record})')
+        + f' as processes; {network}, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}')
+    if record is not None:
+        record.parent.mkdir(parents=True, exist_ok=True)
     try:
         result = run_demo(model_name=args.model, seconds=args.seconds, seed=args.seed,
-                          burn_in=args.burn_in, network=network, log=log)
+                          burn_in=args.burn_in, network=network, record=record, log=log)
     except TimeoutError as err:
         raise LiveError(str(err)) from err
     if args.json:

@@ -211,6 +211,33 @@ def test_the_bulk_parser_reads_every_message_as_the_typestore_does() -> None:
     assert res.other_names[0][1] == ('other',)
 
 
+def test_a_deferred_template_is_verified_and_a_disagreement_refuses_the_fast_path(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    msgs = [_js(BASE + k * T_NS, velocity=[0.01 * k]) for k in range(20)]
+    lengths = np.array([len(m) for m in msgs], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    buf = cdr.as_uint8(b''.join(msgs))
+    honest = bags._joint_fallback('x_axis')
+
+    def liar(data: bytes) -> Any:
+        r = honest(data)
+        return (r[0], r[1] + 1, *r[2:])                    # another stamp than the bytes'
+    for fallback, ok in ((honest, True), (liar, False)):
+        parser = cdr.JointStateParser('x_axis', fallback, defer=True)
+        res = parser.parse(buf, starts, lengths)
+        assert (res.reason == 0).all() and parser.templated == 20
+        assert parser.verify() is ok and parser.verify()   # checked once
+        now = cdr.JointStateParser('x_axis', fallback)     # not deferred: never used
+        assert now.parse(buf, starts, lengths).stamp_ns.tolist() == [
+            fallback(m)[1] for m in msgs] and now.templated == (20 if ok else 0)
+    path = _bag(tmp_path / 'b', msgs)
+    monkeypatch.setattr(cdr.JointStateParser, 'verify', lambda self: False)
+    stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
+    with pytest.raises(bags._FastReadUnsupported, match='disagrees'):
+        list(stream.blocks())
+    assert_reads_like_reference(path)                      # read again, through rosbags
+
+
 def _bag(path: Path, payloads: list[bytes], logs: list[int] | None = None,
          topic: str = '/joint_states') -> Path:
     with bags.BagWriter(path) as w:

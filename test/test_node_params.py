@@ -49,6 +49,7 @@ CASES = [
     Case('simulator', 'seed', 1.5, -1, 7),
     Case('simulator', 'speed_factor', 'fast', 0.0, 4.0),
     Case('simulator', 'wait_for_subscribers', 0.5, -3, 2),
+    Case('simulator', 'wait_for_truth_subscribers', 'all', -1, 1),
 ]
 SPECS = {'estimator': ESTIMATOR_PARAMETERS, 'simulator': SIMULATOR_PARAMETERS}
 CLASSES = {'estimator': EstimatorNode, 'simulator': SimulatorNode}
@@ -139,6 +140,18 @@ def test_example_parameter_file_is_what_the_node_runs_with() -> None:
             expected = {'filter': 'kf', 'gap_factor': 2.5}.get(name, value)
             assert node.get_parameter(name).value == expected, name
         assert node.filter == 'kf'
+
+
+def test_default_filter_is_imm_documented_and_in_the_example_file(nodes: dict[str, Any]) -> None:
+    est = nodes['estimator']
+    assert est.filter == 'imm' and est.pipeline.estimator.name == 'imm'
+    d = est.describe_parameter('filter')
+    assert 'imm (the default' in d.description
+    assert d.additional_constraints == ('one of: mkf, mkf_paper, kf, mkf_aug, imm, pf; '
+                                        'read-only (set at start-up)')
+    path = REPO_ROOT / 'config' / 'estimator.params.yaml'
+    values = yaml.safe_load(path.read_text(encoding='utf-8'))['/**']['ros__parameters']
+    assert values['filter'] == 'imm'
 
 
 # --------------------------------------------------------------------------- start-up errors

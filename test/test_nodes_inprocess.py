@@ -22,6 +22,7 @@ from sandwich_estimator.pipeline import EstimationPipeline, PipelineConfig
 from sandwich_estimator.plant import simulate
 from sandwich_estimator.ros import conversions as conv
 from sandwich_estimator.ros.estimator_node import EstimatorNode
+from sandwich_estimator.ros.params import NODE_FILTERS
 from sandwich_estimator.ros.simulator_node import SimulatorNode
 from sandwich_estimator.testing.harness import Collector, Harness, fresh_domain_id
 
@@ -166,7 +167,7 @@ def _sample(stamp_ns: int, u: float, vel: float, joint: str = 'x_axis') -> Joint
 
 
 def test_gaps_malformed_and_bad_values_are_counted_and_match_the_core(harness: Harness) -> None:
-    est = harness.node(EstimatorNode)
+    est = harness.node(EstimatorNode, params={'filter': 'mkf'})
     pub = harness.listener.create_publisher(JointState, 'joint_states', 100)
     states = harness.collect(JointState, '/estimator/state')
     diags = harness.collect(DiagnosticArray, '/diagnostics')
@@ -237,7 +238,7 @@ def test_gaps_malformed_and_bad_values_are_counted_and_match_the_core(harness: H
 def test_reset_service_reinitialises_the_filter(harness: Harness) -> None:
     sim = harness.node(SimulatorNode, params={'seed': 2})
     sim.stop()
-    est = harness.node(EstimatorNode)
+    est = harness.node(EstimatorNode, params={'filter': 'mkf'})
     joint = harness.collect(JointState, 'joint_states')
     states = harness.collect(JointState, '/estimator/state')
     harness.spin_until(lambda: sim.pub_joint.get_subscription_count() >= 2
@@ -312,23 +313,87 @@ def test_simulator_waits_for_subscribers_and_applies_speed_factor(harness: Harne
     assert sim.publish_sample() is not None
 
 
+def test_simulator_waits_for_truth_subscribers(harness: Harness) -> None:
+    sim = harness.node(SimulatorNode, params={'wait_for_subscribers': 1,
+                                              'wait_for_truth_subscribers': 1})
+    sim.stop()
+    harness.collect(JointState, 'joint_states')
+    harness.collect(JointState, 'truth/state')
+    harness.collect(UInt8, 'truth/zone')
+    harness.spin_until(lambda: sim.pub_joint.get_subscription_count() >= 1
+                       and sim.pub_state.get_subscription_count() >= 1
+                       and sim.pub_zone.get_subscription_count() >= 1, what='discovery')
+    assert sim.publish_sample() is None                       # truth/backlash_output: none yet
+    truth_v = harness.collect(Float64, 'truth/backlash_output')
+    harness.spin_until(lambda: sim.pub_v.get_subscription_count() >= 1, what='discovery')
+    assert sim.publish_sample() is not None
+    harness.spin_until(lambda: len(truth_v) == 1, what='the first sample')
 
-@pytest.mark.parametrize('filter_name', PRACTICAL)
+
+
+@pytest.mark.parametrize('filter_name', NODE_FILTERS)
 def test_every_live_filter_equals_the_offline_core(harness: Harness, filter_name: str) -> None:
-    """Each estimator the node offers, 300 samples: live = the core on the same samples."""
+    """Each estimator the node offers, 300 samples: live = the core on the same samples,
+    the zone probabilities of the filters that give them included."""
+    assert set(PRACTICAL) < set(NODE_FILTERS) and 'pf' in NODE_FILTERS
     sim = harness.node(SimulatorNode, params={'seed': 5})
     sim.stop()
     est = harness.node(EstimatorNode, params={'filter': filter_name})
     joint = harness.collect(JointState, 'joint_states')
     states = harness.collect(JointState, '/estimator/state')
     zones = harness.collect(UInt8, '/estimator/zone')
+    probs = harness.collect(Float64MultiArray, '/estimator/zone_probabilities')
+    with_probs = filter_name in ('imm', 'pf')
+    assert (est.pub_probs is not None) == with_probs
     harness.spin_until(lambda: sim.pub_joint.get_subscription_count() >= 2
-                       and est.pub_state.get_subscription_count() >= 1, what='discovery')
-    harness.step(sim, 300, wait_for=[joint, states, zones], batch=10)
+                       and est.pub_state.get_subscription_count() >= 1
+                       and (not with_probs or probs.subscription.get_publisher_count() >= 1),
+                       what='discovery')
+    harness.step(sim, 300, wait_for=[joint, states, zones, *([probs] if with_probs else [])],
+                 batch=10)
     received = [conv.parse_joint_state(m, 'x_axis') for m in joint.messages]
-    outputs = _offline(filter_name, received)           # type: ignore[arg-type]
+    pipeline = EstimationPipeline(load_model('xaxis'), PipelineConfig(filter=filter_name))
+    outputs, offline_probs = [], []
+    for sample in received:
+        assert isinstance(sample, conv.JointSample)
+        outputs.append(pipeline.process(sample.stamp_ns, sample.effort, sample.velocity))
+        offline_probs.append(np.array(getattr(pipeline.estimator, 'zone_probabilities', [])))
     x_off = np.array([o.result.x for o in outputs])
     assert np.max(np.abs(_positions(states) - x_off)) <= 1e-9
     live_zones = [m.data for m in zones.messages]
     assert live_zones == [o.result.zone for o in outputs]
     assert set(live_zones) <= ({0} if filter_name == 'kf' else set(ZONES))
+    if with_probs:
+        live_p = np.array([conv.parse_zone_probabilities(m) for m in probs.messages])
+        assert live_p.shape == (300, 3)
+        assert np.max(np.abs(live_p - np.array(offline_probs))) <= 1e-9
+    else:
+        assert harness.listener.count_publishers('/estimator/zone_probabilities') == 0
+        assert len(probs) == 0
+
+
+def test_default_imm_publishes_zone_probabilities_once_per_state(harness: Harness) -> None:
+    """The default filter is imm; a burst of 300 samples sent at once (taken several per
+    callback) gives 300 states and 300 probability triples, finite, summing to 1, whose
+    largest entry is the published zone."""
+    sim = harness.node(SimulatorNode, params={'seed': 6})
+    sim.stop()
+    est = harness.node(EstimatorNode)
+    assert est.filter == 'imm' and est.get_parameter('filter').value == 'imm'
+    joint = harness.collect(JointState, 'joint_states')
+    states = harness.collect(JointState, '/estimator/state')
+    zones = harness.collect(UInt8, '/estimator/zone')
+    probs = harness.collect(Float64MultiArray, '/estimator/zone_probabilities')
+    harness.spin_until(lambda: sim.pub_joint.get_subscription_count() >= 2
+                       and probs.subscription.get_publisher_count() >= 1, what='discovery')
+    stamps = harness.step(sim, 300, wait_for=[joint, states, zones, probs], batch=300)
+    harness.settle([states, probs], quiet_sec=0.2)
+    assert len(states) == len(probs) == len(zones) == 300 and est.published == 300
+    assert [conv.stamp_to_ns(m.header.stamp) for m in states.messages] == stamps
+    assert all([(d.label, d.size, d.stride) for d in m.layout.dim] == [('zone', 3, 3)]
+               for m in probs.messages)
+    p = np.array([conv.parse_zone_probabilities(m) for m in probs.messages])
+    assert p.shape == (300, 3) and np.all(np.isfinite(p)) and np.all(p >= 0.0)
+    assert np.max(np.abs(p.sum(axis=1) - 1.0)) <= 1e-12
+    assert [m.data for m in zones.messages] == (np.argmax(p, axis=1) + 1).tolist()
+    assert len(set(np.argmax(p, axis=1))) == 3          # all three zones occur

@@ -9,16 +9,21 @@ import statistics
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from rosbags.rosbag2 import Reader
 from sensor_msgs.msg import JointState
 from std_msgs.msg import UInt8
 from std_srvs.srv import Trigger
 
+from sandwich_estimator import bags
+from sandwich_estimator.cli_live import DemoResult, demo_commands, format_demo
 from sandwich_estimator.ros import conversions as conv
 from sandwich_estimator.testing.harness import (
     Harness,
@@ -80,6 +85,7 @@ def test_simulator_and_estimator_processes_live(ros_install: Any, tmp_path: Path
                 for m in diag.messages[-3:] if m.status), timeout_sec=5.0,
                 what='/diagnostics counting the reset')
         finally:
+            t_stop = time.monotonic_ns()
             for p in procs:
                 codes[p.name] = p.stop(signal.SIGINT)
         h.settle([joint, state, zone, diag])
@@ -95,11 +101,13 @@ def test_simulator_and_estimator_processes_live(ros_install: Any, tmp_path: Path
         assert np.all(np.isfinite(s.x)) and s.names == ['x11', 'x12', 'x21', 'x22']
     assert {m.data for m in zone.messages} <= {1, 2, 3}
 
-    # real time: 50 Hz of samples, stamps 20 ms apart
+    # real time: 50 Hz of samples, stamps 20 ms apart (the rate over what arrived while
+    # this listener spun; what it takes after the stops arrives as late as they took)
     stamps = np.array(sorted(input_stamps))
     assert np.all(np.diff(stamps) == 20_000_000)
-    span = (joint.arrivals_ns[-1] - joint.arrivals_ns[0]) / 1e9
-    rate = (len(joint) - 1) / span
+    running = [t for t in joint.arrivals_ns if t <= t_stop]
+    span = (running[-1] - running[0]) / 1e9
+    rate = (len(running) - 1) / span
     assert 45.0 <= rate <= 55.0, f'{rate:.1f} Hz'
     assert len(state) == len(joint)         # nothing lost: the listener matched beforehand
 
@@ -155,20 +163,64 @@ def _sandwich(*args: str, timeout: float) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, timeout=timeout, check=False)
 
 
-def test_demo_command_runs_the_nodes_live_and_reports() -> None:
-    proc = _sandwich('demo', '--seconds', '4', '--burn-in', '50', '--json', timeout=120)
+def test_demo_command_runs_the_nodes_live_records_a_bag_and_reports(tmp_path: Path) -> None:
+    bag = tmp_path / 'out' / 'demo'
+    proc = _sandwich('demo', '--seconds', '4', '--burn-in', '50', '--record', str(bag), '--json',
+                     timeout=180)
     assert proc.returncode == 0, proc.stderr
     assert 'Traceback' not in proc.stderr
     r = json.loads(proc.stdout)
-    assert r['samples'] >= 190 and 45 <= r['rate_hz'] <= 55
-    assert r['estimates'] == {'mkf': r['samples'], 'kf': r['samples']}
-    assert r['offline_max_diff'] == {'mkf': 0.0, 'kf': 0.0} or all(
-        v <= 1e-9 for v in r['offline_max_diff'].values())
-    assert set(r['offline_max_diff']) == {'mkf', 'kf'}
-    assert r['l2']['mkf'] < r['l2']['kf'] and r['l2']['oracle'] > 0
+    n = r['samples']
+    assert n >= 190 and 45 <= r['rate_hz'] <= 55
+    assert r['estimates'] == {'mkf': n, 'kf': n, 'imm': n}
+    assert r['zone_probabilities'] == {'imm': n}
+    assert set(r['offline_max_diff']) == {'mkf', 'kf', 'imm'}
+    assert all(v <= 1e-9 for v in r['offline_max_diff'].values()), r['offline_max_diff']
+    assert r['l2']['mkf'] < r['l2']['kf'] and r['l2']['imm'] < r['l2']['kf']
+    assert r['l2']['oracle'] > 0
     for shares in r['zone_shares'].values():
         assert math.isclose(sum(shares.values()), 1.0)
     assert r['latency_node']['mkf']['p50'] > 0 and not r['problems']
+
+    # the bag the recorder finished on SIGINT: metadata.yaml, read back with rosbags
+    assert r['bag']['path'] == str(bag) and (bag / 'metadata.yaml').is_file()
+    assert not list(bag.parent.glob('.*')), 'a temporary directory was left behind'
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['storage_identifier'] == 'mcap'
+    counts = {t['topic_metadata']['name']: t['message_count']
+              for t in meta['topics_with_message_count']}
+    assert counts == r['bag']['counts'] and meta['message_count'] == sum(counts.values())
+    store = bags.typestore()
+    read: Counter[str] = Counter()
+    with Reader(bag) as reader:
+        for conn, _, raw in reader.messages():
+            store.deserialize_cdr(raw, conn.msgtype)
+            read[conn.topic] += 1
+    assert dict(read) == counts
+    expected = {f'/{t}': n for t in ('joint_states', 'truth/state', 'truth/zone',
+                                      'truth/backlash_output')}
+    for f in ('mkf', 'kf', 'imm'):
+        expected.update({f'/{f}/{t}': n for t in ('state', 'covariance', 'zone',
+                                                  'backlash_output')})
+    expected['/imm/zone_probabilities'] = n
+    assert {t: c for t, c in counts.items() if t != '/diagnostics'} == expected
+    assert counts['/diagnostics'] >= 3                  # 1 Hz from each of the estimators
+    # what it prints to evaluate the bag works (the model is in the bag's metadata)
+    assert r['bag']['commands'][0] == f'sandwich evaluate {bag} --truth {bag}'
+    res = bags.evaluate_bag(bag, bag, burn_in=50)
+    assert set(res['estimators']) == {'mkf', 'kf', 'imm'} and res['oracle_l2_rms'] > 0
+    for e in res['estimators'].values():
+        assert e['accuracy']['samples'] == n - 50
+
+
+def test_demo_text_names_the_bag_and_the_commands() -> None:
+    r = DemoResult(model='xaxis', seconds=1.0, seed=1, network='test', domain_id='1',
+                   bag={'path': 'out/demo_x', 'messages': 10, 'counts': {'/joint_states': 10},
+                        'commands': demo_commands('out/demo_x')})
+    text = format_demo(r)
+    assert 'out/demo_x: 10 messages on 1 topics (/joint_states 10' in text
+    assert '    sandwich evaluate out/demo_x --truth out/demo_x\n' in text
+    assert 'sandwich plot out/demo_x --truth out/demo_x --dir out/demo_x/figures' in text
 
 
 def test_latency_command_prints_figures() -> None:

@@ -22,7 +22,13 @@ from sandwich_estimator.ros import conversions as conv
 from sandwich_estimator.ros.estimator_node import EstimatorNode
 from sandwich_estimator.ros.recorder_node import RecorderNode
 from sandwich_estimator.ros.replay_node import ReplayNode
-from sandwich_estimator.testing.harness import Harness, NodeProcess, python_module_cmd
+from sandwich_estimator.testing.harness import (
+    Harness,
+    NodeProcess,
+    domain_env,
+    fresh_domain_id,
+    python_module_cmd,
+)
 
 pytestmark = pytest.mark.ros
 
@@ -41,7 +47,8 @@ def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope='module')
 def offline(bag: Path) -> bags.EstimateSeries:
-    """`sandwich estimate BAG` (mkf, the xaxis model the estimator node loads by default)."""
+    """`sandwich estimate BAG` (mkf, which the estimator nodes here are told to run, on the
+    xaxis model they load by default)."""
     out = bag.parent / 'offline'
     bags.estimate_bag(bag, out, model=load_model('xaxis'), filters=['mkf'])
     return bags.read_estimates(out)['estimator']
@@ -49,7 +56,7 @@ def offline(bag: Path) -> bags.EstimateSeries:
 
 @pytest.fixture
 def harness() -> Iterator[Harness]:
-    with Harness() as h:
+    with Harness(domain_id=fresh_domain_id()) as h:
         yield h
 
 
@@ -87,7 +94,7 @@ def check_recording(path: Path, counts: dict[str, int]) -> None:
 def test_replay_into_the_estimator_equals_sandwich_estimate_and_records_a_readable_bag(
         harness: Harness, bag: Path, offline: bags.EstimateSeries, tmp_path: Path) -> None:
     h = harness
-    est = h.node(EstimatorNode)
+    est = h.node(EstimatorNode, params={'filter': 'mkf'})
     rec = h.node(RecorderNode, params={'output': str(tmp_path / 'run'),
                                        'topics': [*EST_TOPICS, '/joint_states']})
     states = h.collect(JointState, '/estimator/state')
@@ -196,18 +203,21 @@ def test_replay_estimator_and_recorder_processes_equal_sandwich_estimate(
     logs = tmp_path / 'logs'
     out = tmp_path / 'live'
     mod = 'sandwich_estimator.ros.'
+    domain = fresh_domain_id()
+    env = domain_env(domain)
     procs = [
-        NodeProcess('estimator', python_module_cmd(mod + 'estimator_node'), log_dir=logs),
+        NodeProcess('estimator', python_module_cmd(mod + 'estimator_node', '-p', 'filter:=mkf'),
+                    log_dir=logs, env=env),
         NodeProcess('recorder', python_module_cmd(
             mod + 'recorder_node', '-p', f'output:={out}',
-            '-p', f'topics:=[{",".join(EST_TOPICS)}]'), log_dir=logs),
+            '-p', f'topics:=[{",".join(EST_TOPICS)}]'), log_dir=logs, env=env),
     ]
     replay = None
 
     def logs_of_all() -> str:
         return '\n'.join(p.describe() for p in [*procs, *([replay] if replay else [])])
     try:
-        with Harness() as h:
+        with Harness(domain_id=domain) as h:
             node = h.listener
             try:
                 h.spin_until(lambda: all(node.count_subscribers(t) >= 1 for t in EST_TOPICS)
@@ -218,7 +228,7 @@ def test_replay_estimator_and_recorder_processes_equal_sandwich_estimate(
                 raise AssertionError(f'{err}\n{logs_of_all()}') from err
             replay = NodeProcess('replay', python_module_cmd(
                 mod + 'replay_node', '-p', f'bag:={bag}', '-p', f'rate:={RATE}',
-                '-p', 'topics:=[/joint_states]'), log_dir=logs)
+                '-p', 'topics:=[/joint_states]'), log_dir=logs, env=env)
             deadline = time.monotonic() + 60
             while replay.returncode is None and time.monotonic() < deadline:
                 h.spin_for(0.2)
@@ -241,7 +251,7 @@ def test_recorder_process_refuses_an_existing_output_with_one_error_line(tmp_pat
     (tmp_path / 'x' / 'f').write_text('keep')
     p = NodeProcess('recorder', python_module_cmd('sandwich_estimator.ros.recorder_node',
                                                   '-p', f'output:={tmp_path / "x"}'),
-                    log_dir=tmp_path / 'logs')
+                    log_dir=tmp_path / 'logs', env=domain_env(fresh_domain_id()))
     assert p.popen.wait(timeout=60) == 2
     err = p.stderr().strip().splitlines()
     assert err[-1].startswith('ERROR: recorder: ') and str(tmp_path / 'x') in err[-1]

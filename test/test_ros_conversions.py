@@ -67,6 +67,7 @@ def test_parsers_never_raise_on_garbage(msg: object) -> None:
     assert conv.parse_joint_state(msg, 'x_axis') == conv.MALFORMED
     assert conv.parse_state(msg) == conv.MALFORMED
     assert conv.parse_covariance(msg) == conv.MALFORMED
+    assert conv.parse_zone_probabilities(msg) == conv.MALFORMED
 
 
 @given(st.lists(st.sampled_from(['x_axis', 'y_axis', '', 'x']), max_size=4),
@@ -123,6 +124,55 @@ def test_zone_message(zone: int) -> None:
 def test_zone_out_of_range_is_refused(zone: int) -> None:
     with pytest.raises(ValueError, match='zone: expected 0'):
         conv.zone_msg(zone)
+
+
+@given(st.lists(st.floats(min_value=0.0, max_value=1.0), min_size=3, max_size=3))
+def test_zone_probabilities_round_trip(p: list[float]) -> None:
+    msg = conv.zone_probabilities_msg(p)
+    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [('zone', 3, 3)]
+    assert msg.layout.data_offset == 0
+    assert np.array_equal(conv.parse_zone_probabilities(msg), np.array(p))
+
+
+def test_zone_probabilities_with_a_wrong_size_or_layout_are_refused() -> None:
+    with pytest.raises(ValueError, match='zone probabilities: expected 3 values, found 2'):
+        conv.zone_probabilities_msg([0.5, 0.5])
+    msg = conv.zone_probabilities_msg([0.2, 0.3, 0.5])
+    msg.layout.dim[0].label = 'rows'
+    assert conv.parse_zone_probabilities(msg) == conv.MALFORMED
+    assert conv.parse_zone_probabilities(conv.covariance_msg(np.eye(3))) == conv.MALFORMED
+
+
+@given(st.integers(min_value=0, max_value=NS_MAX), st.integers(min_value=1, max_value=5),
+       st.integers(min_value=0, max_value=3), finite, st.data())
+def test_reused_estimate_messages_equal_freshly_built_ones(
+        ns: int, n: int, zone: int, v: float, data: st.DataObject) -> None:
+    """EstimateMessages.fill, twice on the same objects, leaves what the builders build."""
+    names = [f'x{i}' for i in range(n)]
+    vectors = st.lists(finite, min_size=n, max_size=n).map(np.array)
+    msgs = conv.EstimateMessages(names, zone_probabilities=True)
+    msgs.fill(1, np.ones(n), np.eye(n), 2, 0.5, np.array([0.1, 0.2, 0.7]))    # then reused
+    x = data.draw(vectors)
+    P = data.draw(st.lists(finite, min_size=n * n, max_size=n * n).map(
+        lambda a: np.array(a).reshape(n, n)))
+    probs = np.array(data.draw(st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3)))
+    msgs.fill(ns, x, P, zone, v, probs)
+    assert msgs.state == conv.state_msg(ns, names, x)
+    assert msgs.covariance == conv.covariance_msg(P)
+    assert msgs.zone == conv.zone_msg(zone)
+    assert msgs.backlash_output == conv.float_msg(v)
+    assert msgs.zone_probabilities == conv.zone_probabilities_msg(probs)
+
+
+def test_estimate_messages_refuse_what_the_builders_refuse() -> None:
+    msgs = conv.EstimateMessages(['a', 'b'])
+    assert msgs.zone_probabilities is None
+    with pytest.raises(ValueError, match='stamp: expected'):
+        msgs.fill(-1, np.zeros(2), np.eye(2), 1, 0.0)
+    with pytest.raises(ValueError, match='zone: expected 0'):
+        msgs.fill(1, np.zeros(2), np.eye(2), 4, 0.0)
+    with pytest.raises(ValueError, match=r'covariance: expected shape \(2, 2\)'):
+        msgs.fill(1, np.zeros(2), np.eye(3), 1, 0.0)
 
 
 def test_diagnostics_build_and_parse() -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 #: the signals that end a node executable
@@ -18,19 +18,19 @@ SHUTDOWN_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 @contextlib.contextmanager
-def signals_deferred() -> Iterator[list[int]]:
-    """Around ``rclpy.init(signal_handler_options=NO)`` and the node's construction.
+def signals_noted() -> Iterator[list[int]]:
+    """Around a node executable's ``main``: SIGINT and SIGTERM are only noted in the
+    yielded list; on leaving, the previous handlers are restored.
 
-    rclpy's signal handlers shut the context down from whichever thread takes the signal;
-    one arriving while a node is being built makes the construction fail with RCLError
-    ('context is invalid', a traceback and exit code 1) and, once under heavy load, left the
-    process hanging. Inside this block SIGINT and SIGTERM are only noted in the
-    yielded list; on leaving it Python's handlers are restored and rclpy's installed, so
-    during spin rclpy handles them as usual. A caller that finds the list non-empty ends
-    cleanly instead of spinning.
+    rclpy's own handlers shut the context down at once from another thread, whatever the
+    node is doing: one arriving while a node is being built made the construction fail
+    with RCLError ('context is invalid', a traceback, exit code 1, and once under heavy
+    load a hanging process); one arriving inside a callback cut it short, so the simulator
+    published a sample's joint_states without its truth, and the executor raised RCLError.
+    So ``main`` calls ``rclpy.init(signal_handler_options=SignalHandlerOptions.NO)`` inside
+    this block and spins with :func:`spin_until_signal`, which returns between two
+    callbacks once a signal was noted; the node then ends cleanly (exit code 0).
     """
-    from rclpy.signals import SignalHandlerOptions, install_signal_handlers
-
     pending: list[int] = []
 
     def note(signum: int, frame: Any) -> None:
@@ -42,4 +42,51 @@ def signals_deferred() -> Iterator[list[int]]:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-    install_signal_handlers(SignalHandlerOptions.ALL)
+
+
+def spin_until_signal(node: Any, pending: list[int], *,
+                      done: Callable[[], bool] | None = None, period: float = 0.1) -> None:
+    """Spin ``node`` on a SingleThreadedExecutor until ``pending`` (see :func:`signals_noted`)
+    is non-empty, ``done()`` holds, or the context is shut down.
+
+    A noted signal is acted on once the current callback has finished, within ``period`` s
+    when the node is idle (Python runs signal handlers only between the executor's waits).
+    """
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while not pending and node.context.ok() and not (done is not None and done()):
+            executor.spin_once(timeout_sec=period)
+    finally:
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=1.0)
+
+
+def flush_publishers(node: Any, timeout_sec: float = 0.5) -> bool:
+    """Wait (at most ``timeout_sec`` in all) until every reliable publisher of ``node`` has
+    its messages acknowledged by the matched subscribers; whether they all were.
+
+    Called before a node executable destroys its node: a message published just before
+    the end otherwise reached some subscribers and not others (the writer was gone before
+    it was sent to, or repeated for, all of them). Acknowledgements come with the
+    writer's heartbeats, so this takes up to ``timeout_sec`` even when every message has
+    arrived; a message is sent within milliseconds.
+    """
+    import time
+
+    from rclpy.duration import Duration
+
+    if not node.context.ok():
+        return False
+    deadline = time.monotonic() + timeout_sec
+    acked = True
+    for pub in list(node.publishers):
+        left = max(0.0, deadline - time.monotonic())
+        try:
+            acked = pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))) and acked
+        except Exception:       # noqa: BLE001 (a destroyed publisher, a shut-down context)
+            acked = False
+    return acked
+

@@ -8,6 +8,7 @@ never raise: a malformed message from the network is counted and skipped, not a 
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -28,6 +29,10 @@ NO_VELOCITY = 'no_velocity'     #: the joint is named but has no velocity entry
 NO_EFFORT = 'no_effort'         #: the joint is named but has no effort entry
 MALFORMED = 'malformed'         #: anything else that makes the message unreadable
 PARSE_REASONS = (OTHER_JOINT, NO_VELOCITY, NO_EFFORT, MALFORMED)
+
+#: the Float64MultiArray layout of ``~/zone_probabilities``: one dim, (p(up), p(memory), p(down))
+ZONE_PROBABILITIES_DIM = 'zone'
+ZONE_PROBABILITIES_SIZE = 3
 
 #: DiagnosticStatus levels, as ints (the message field is a single byte)
 LEVEL_OK, LEVEL_WARN, LEVEL_ERROR, LEVEL_STALE = 0, 1, 2, 3
@@ -168,6 +173,84 @@ def zone_msg(zone: int) -> UInt8:
 def float_msg(value: float) -> Float64:
     """``~/backlash_output`` / ``truth/backlash_output``."""
     return Float64(data=float(value))
+
+
+def zone_probabilities_msg(p: Iterable[float]) -> Float64MultiArray:
+    """``~/zone_probabilities``: (p(up), p(memory), p(down)), layout dim ``zone`` (size 3)."""
+    data = np.asarray(p, dtype=float).ravel()
+    if data.shape != (ZONE_PROBABILITIES_SIZE,):
+        msg = f'zone probabilities: expected {ZONE_PROBABILITIES_SIZE} values, found {data.size}'
+        raise ValueError(msg)
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=ZONE_PROBABILITIES_DIM,
+                                          size=ZONE_PROBABILITIES_SIZE,
+                                          stride=ZONE_PROBABILITIES_SIZE)]
+    msg.layout.data_offset = 0
+    msg.data = data.tolist()
+    return msg
+
+
+def parse_zone_probabilities(msg: Any) -> np.ndarray | str:
+    """The 3 probabilities (up, memory, down) of a ``~/zone_probabilities`` message, or a reason."""
+    try:
+        dims = list(msg.layout.dim)
+        if len(dims) != 1 or dims[0].label != ZONE_PROBABILITIES_DIM or (
+                int(dims[0].size) != ZONE_PROBABILITIES_SIZE):
+            return MALFORMED
+        offset = int(msg.layout.data_offset)
+        data = np.array(msg.data, dtype=float)
+        if data.shape[0] < offset + ZONE_PROBABILITIES_SIZE:
+            return MALFORMED
+        return data[offset:offset + ZONE_PROBABILITIES_SIZE]
+    except (AttributeError, TypeError, ValueError, OverflowError):
+        return MALFORMED
+
+
+class EstimateMessages:
+    """The estimator's output messages, built once and refilled for every sample.
+
+    rclpy serialises a message inside ``publish``, so one object per topic serves every
+    sample; refilling it costs a few attribute stores instead of building a JointState, a
+    Header, a Time, a Float64MultiArray and its layout per sample. What :meth:`fill` leaves
+    in the messages equals what :func:`state_msg`, :func:`covariance_msg`, :func:`zone_msg`,
+    :func:`float_msg` and :func:`zone_probabilities_msg` build (a test checks it).
+    """
+
+    def __init__(self, state_names: Sequence[str], *, zone_probabilities: bool = False) -> None:
+        n = len(state_names)
+        self.n = n
+        self.state = state_msg(0, state_names, np.zeros(n))
+        self._stamp = self.state.header.stamp
+        self.covariance = covariance_msg(np.zeros((n, n)))
+        self.zone = zone_msg(0)
+        self.backlash_output = float_msg(0.0)
+        self.zone_probabilities = (zone_probabilities_msg([0.0, 1.0, 0.0])
+                                   if zone_probabilities else None)
+
+    def fill(self, stamp_ns: int, x: np.ndarray, P: np.ndarray, zone: int, v: float,
+             probabilities: np.ndarray | None = None) -> None:
+        """Put one estimate into the messages (x̂ (n,), P (n, n), zone 0 … 3, v̂, π (3,))."""
+        sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+        if not 0 <= sec <= _INT32_MAX:
+            msg = f'stamp: expected 0 … {_INT32_MAX} s, found {stamp_ns} ns'
+            raise ValueError(msg)
+        self._stamp.sec = sec
+        self._stamp.nanosec = nanosec
+        self.state.position = array('d', np.asarray(x, dtype=float).ravel().tolist())
+        P = np.asarray(P, dtype=float)
+        if P.shape != (self.n, self.n):
+            msg = f'covariance: expected shape ({self.n}, {self.n}), found {P.shape}'
+            raise ValueError(msg)
+        self.covariance.data = array('d', P.ravel().tolist())
+        zone = int(zone)
+        if not 0 <= zone <= 3:
+            msg = f'zone: expected 0 … 3, found {zone}'
+            raise ValueError(msg)
+        self.zone.data = zone
+        self.backlash_output.data = float(v)
+        if self.zone_probabilities is not None and probabilities is not None:
+            self.zone_probabilities.data = array(
+                'd', np.asarray(probabilities, dtype=float).ravel().tolist())
 
 
 # --------------------------------------------------------------------------- diagnostics

@@ -8,6 +8,9 @@ bag tools run; what it returns is published:
   stamp of the input sample), ``~/covariance`` (Float64MultiArray, P[k|k] row-major, layout
   dims ``rows``, ``cols``), ``~/zone`` (UInt8: 1 up, 2 memory, 3 down; the conventional
   ``kf`` has no zone and publishes 0), ``~/backlash_output`` (Float64 v̂);
+- ``~/zone_probabilities`` (Float64MultiArray: p(up), p(memory), p(down), layout dim
+  ``zone`` of size 3), once per estimate, by the filters that compute them (``imm``, the
+  default, and ``pf``);
 - ``/diagnostics`` every ``diagnostics_period`` s: OK / WARN (samples skipped, gaps) /
   ERROR (filter re-initialised as unhealthy) / STALE (no samples), with counters, mean NIS,
   the current zone and the receive → publish latency;
@@ -16,6 +19,14 @@ bag tools run; what it returns is published:
 A sample the pipeline drops (zero, repeated or old stamp) publishes nothing; one without a
 usable measurement or input still gives a (predict-only) estimate. Stamp gaps become predict
 steps holding the last input, counted as gaps and lost samples.
+
+Speed (issue 6).  rclpy's executor rebuilds its wait set over every entity of the node for
+each callback, which costs more than the estimate itself, so one callback takes every
+``joint_states`` message already waiting (up to :data:`DRAIN` more); the output messages
+are built once and refilled (:class:`~.conversions.EstimateMessages`); the output
+publishers carry no QoS event handlers; and the reliable history is ``qos_depth`` (1000)
+deep, 0.5 s at 2 kHz.  With the ``mkf`` this keeps up with more than 2 k samples/s without
+loss (``sandwich bench --only live``).
 """
 
 from __future__ import annotations
@@ -29,9 +40,12 @@ from typing import Any
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.publisher import Publisher
 from rclpy.qos import (
     HistoryPolicy,
     QoSProfile,
@@ -47,7 +61,7 @@ from .. import topics
 from ..errors import SandwichError
 from ..pipeline import REJECT_REASONS, EstimationPipeline, Output
 from . import conversions as conv
-from . import signals_deferred
+from . import flush_publishers, signals_noted, spin_until_signal
 from .params import (
     ESTIMATOR_PARAMETERS,
     EstimatorSettings,
@@ -59,6 +73,8 @@ from .params import (
 
 #: how many recent samples the latency figures in /diagnostics cover
 LATENCY_WINDOW = 1000
+#: joint_states messages taken per executor callback beyond the one it was called with
+DRAIN = 64
 #: reasons a joint_states message is skipped before the pipeline (it never sees them)
 PARSE_SKIPS = (conv.NO_VELOCITY, conv.NO_EFFORT, conv.MALFORMED)
 
@@ -96,12 +112,28 @@ class EstimatorNode(Node):
         out_qos = QoSProfile(depth=s.qos_depth, history=HistoryPolicy.KEEP_LAST,
                              reliability=ReliabilityPolicy.RELIABLE)
         in_qos = qos_profile_sensor_data if s.qos == 'sensor_data' else out_qos
-        self.pub_state = self.create_publisher(JointState, '~/' + topics.EST_STATE, out_qos)
-        self.pub_cov = self.create_publisher(Float64MultiArray, '~/' + topics.EST_COVARIANCE,
-                                             out_qos)
-        self.pub_zone = self.create_publisher(UInt8, '~/' + topics.EST_ZONE, out_qos)
-        self.pub_v = self.create_publisher(Float64, '~/' + topics.EST_BACKLASH, out_qos)
-        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        # The output publishers go without rclpy's default QoS event handlers (incompatible
+        # QoS / type warnings): each is one more entry in the wait set the executor rebuilds
+        # for every sample (six publishers: ~0.3 ms per sample on a loaded 2-core machine).
+        # A subscriber with an incompatible QoS still warns on its own side; the joint_states
+        # subscription keeps them (a best-effort sensor publisher must be reported here).
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
+
+        def publisher(msg_type: Any, name: str, qos: QoSProfile | int) -> Publisher:
+            return self.create_publisher(msg_type, name, qos, event_callbacks=quiet)
+
+        self.pub_state = publisher(JointState, '~/' + topics.EST_STATE, out_qos)
+        self.pub_cov = publisher(Float64MultiArray, '~/' + topics.EST_COVARIANCE, out_qos)
+        self.pub_zone = publisher(UInt8, '~/' + topics.EST_ZONE, out_qos)
+        self.pub_v = publisher(Float64, '~/' + topics.EST_BACKLASH, out_qos)
+        # ~/zone_probabilities only for a filter that gives them (imm, pf)
+        self.pub_probs = (publisher(Float64MultiArray, '~/' + topics.EST_ZONE_PROBABILITIES,
+                                    out_qos)
+                          if getattr(self.pipeline.estimator, 'zone_probabilities', None)
+                          is not None else None)
+        self._msgs = conv.EstimateMessages(self.state_names,
+                                           zone_probabilities=self.pub_probs is not None)
+        self.pub_diag = publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
         self.reset_service = self.create_service(Trigger, '~/' + topics.EST_RESET, self._on_reset)
         self.sub = self.create_subscription(JointState, topics.JOINT_STATES,
                                             self._on_joint_states, in_qos)
@@ -116,6 +148,26 @@ class EstimatorNode(Node):
 
     # ----------------------------------------------------------------- samples
     def _on_joint_states(self, msg: JointState) -> None:
+        """One executor callback: this message, then up to ``DRAIN`` more already waiting.
+
+        Taking the waiting messages here, straight from the subscription, spares each of
+        them a round through the executor (a wait set rebuilt over every entity of the
+        node), which costs more than the estimate itself; timers and services still run
+        between callbacks.
+        """
+        self._on_sample(msg)
+        sub = self.sub
+        for _ in range(DRAIN):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(JointState, False)
+            except InvalidHandle:       # destroyed under us (shutdown)
+                return
+            if taken is None:
+                return
+            self._on_sample(taken[0])
+
+    def _on_sample(self, msg: JointState) -> None:
         t_in = time.perf_counter_ns()
         self.messages += 1
         sample = conv.parse_joint_state(msg, self.settings.joint)
@@ -141,13 +193,21 @@ class EstimatorNode(Node):
                 throttle_duration_sec=5.0)
 
     def publish_output(self, out: Output) -> None:
-        """Publish one pipeline output on ``~/state`` (first), covariance, zone, backlash."""
+        """Publish one pipeline output on ``~/state`` (first), covariance, zone, backlash
+        and, for a filter that gives them, the zone probabilities."""
         r = out.result
-        self.pub_state.publish(conv.state_msg(out.stamp_ns, self.state_names, r.x))
+        m = self._msgs
+        pub_probs = self.pub_probs
+        probs = (None if pub_probs is None
+                 else getattr(self.pipeline.estimator, 'zone_probabilities', None))
+        m.fill(out.stamp_ns, r.x, r.P, r.zone, r.v, probs)
+        self.pub_state.publish(m.state)
         self._t_state_ns = time.perf_counter_ns()
-        self.pub_cov.publish(conv.covariance_msg(r.P))
-        self.pub_zone.publish(conv.zone_msg(r.zone))
-        self.pub_v.publish(conv.float_msg(r.v))
+        self.pub_cov.publish(m.covariance)
+        self.pub_zone.publish(m.zone)
+        self.pub_v.publish(m.backlash_output)
+        if pub_probs is not None and probs is not None:
+            pub_probs.publish(m.zone_probabilities)
         self.published += 1
         self.last_zone = int(r.zone)
         self.last_stamp_ns = out.stamp_ns
@@ -260,7 +320,7 @@ def main(args: list[str] | None = None) -> int:
     A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
     line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
     """
-    with signals_deferred() as pending:     # see there: no signal while the node is built
+    with signals_noted() as pending:        # see there: a signal ends it between callbacks
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         try:
             node = EstimatorNode()
@@ -268,19 +328,14 @@ def main(args: list[str] | None = None) -> int:
             print(f'ERROR: {err}', file=sys.stderr)
             rclpy.try_shutdown()
             return 2
-    try:
-        if not pending:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM shut the context down under a callback or the executor, which
-        # then raise RCLError ('context is invalid'): a clean end all the same
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            spin_until_signal(node, pending)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            flush_publishers(node)          # the last messages reach every subscriber
+            node.destroy_node()
+            rclpy.try_shutdown()
     return 0
 
 

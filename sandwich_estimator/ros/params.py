@@ -106,15 +106,27 @@ class ParamSpec:
 
 # --------------------------------------------------------------------------- the tables
 
+#: what the estimator node's ``filter`` accepts: every practical estimator and the pf
+NODE_FILTERS: tuple[str, ...] = (*PRACTICAL, 'pf')
+#: the node's default filter: the most accurate one that keeps up with the rig's 50 Hz
+#: (issue 7; about 0.4 ms per sample)
+DEFAULT_FILTER = 'imm'
+
 ESTIMATOR_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('model', 'xaxis', 'Built-in model (xaxis, paper_sim) or the path of a model '
               'YAML file (DESIGN §4).', read_only=True, nonempty=True),
     ParamSpec('joint', DEFAULT_JOINT, 'The joint picked by name from joint_states.',
               read_only=True, nonempty=True),
-    ParamSpec('filter', 'mkf', f'Estimator, one of {", ".join(PRACTICAL)}: mkf is the '
-              'switched model with an update on every sample, mkf_paper the update gated as '
-              'printed (eq. 14), kf the conventional filter (backlash ignored; it has no zone '
-              'and publishes ~/zone 0).', read_only=True, choices=PRACTICAL),
+    ParamSpec('filter', DEFAULT_FILTER, f'Estimator, one of {", ".join(NODE_FILTERS)}. '
+              'imm (the default: the most accurate filter that keeps up with the sample rate, '
+              'about 0.4 ms per sample) mixes the three zone models and publishes '
+              '~/zone_probabilities; mkf is the switched model with an update on every '
+              'sample, mkf_paper the update gated as printed (eq. 14), kf the conventional '
+              'filter (backlash ignored; it has no zone and publishes ~/zone 0), mkf_aug the '
+              'MKF with v[k-1] as a state, pf the particle filter (the near-optimal yardstick, '
+              'with its 10000 particles, about 1 ms per sample, as offline; publishes '
+              '~/zone_probabilities).',
+              read_only=True, choices=NODE_FILTERS),
     ParamSpec('q', 0.0, "Filter process noise Q = q·I; 0 takes the model's noise.Q.",
               read_only=True, low=0.0, high=1.0e6),
     ParamSpec('r', 0.0, "Filter measurement noise R in model units²; 0 takes the model's "
@@ -127,7 +139,7 @@ ESTIMATOR_PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec('qos', 'reliable', 'QoS of the joint_states subscription: reliable (KEEP_LAST, '
               'qos_depth deep) or sensor_data (best effort, depth 5).',
               read_only=True, choices=('reliable', 'sensor_data')),
-    ParamSpec('qos_depth', 100, 'History depth of the reliable joint_states subscription and '
+    ParamSpec('qos_depth', 1000, 'History depth of the reliable joint_states subscription and '
               'of the published topics.', read_only=True, low=1, high=100_000),
     ParamSpec('diagnostics_period', 1.0, 'Seconds between /diagnostics messages.',
               low=0.1, high=3600.0),
@@ -156,6 +168,9 @@ SIMULATOR_PARAMETERS: tuple[ParamSpec, ...] = (
               'the sample time; stamps still step by the sample time.', low=0.01, high=1000.0),
     ParamSpec('wait_for_subscribers', 0, 'Publish the first sample only once joint_states has '
               'this many subscribers (0: start at once).', low=0, high=1000),
+    ParamSpec('wait_for_truth_subscribers', 0, 'And only once each truth/* topic has this '
+              'many subscribers (a recorder of the ground truth; 0: do not wait).',
+              low=0, high=1000),
 )
 
 
@@ -187,6 +202,7 @@ class SimulatorSettings:
     seed: int
     speed_factor: float
     wait_for_subscribers: int
+    wait_for_truth_subscribers: int = 0
 
     @property
     def timer_period(self) -> float:
@@ -232,7 +248,8 @@ def simulator_settings(values: Mapping[str, Any], *,
     return SimulatorSettings(model=model, joint=values['joint'], excitation=excitation,
                              Q=np.array(Q), R=R, seed=values['seed'],
                              speed_factor=values['speed_factor'],
-                             wait_for_subscribers=values['wait_for_subscribers'])
+                             wait_for_subscribers=values['wait_for_subscribers'],
+                             wait_for_truth_subscribers=values['wait_for_truth_subscribers'])
 
 
 # --------------------------------------------------------------------------- rclpy glue

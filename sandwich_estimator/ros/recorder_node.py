@@ -5,7 +5,10 @@ Messages arrive serialised (``raw=True`` subscriptions) and go unchanged into a
 version 9, written in a temporary sibling directory and renamed to ``output`` when the
 node finishes (SIGINT, SIGTERM, ``max_messages``/``duration`` reached, or :meth:`close`).
 The log time of a message is its arrival on the node's clock (sim time with
-``use_sim_time``).  Parameters:
+``use_sim_time``).  A callback also takes the messages already waiting on its topic (one
+executor round per message would cost more than writing it), and SIGINT or SIGTERM first
+take what has arrived on every topic, then finish the bag: a run stopped right after its
+last message still has it.  Parameters:
 
 - ``output`` (string, required): the bag directory to create;
 - ``topics`` (string array): the topics to record; empty records every topic seen
@@ -15,7 +18,10 @@ The log time of a message is its arrival on the node's clock (sim time with
 - ``qos`` (``reliable`` | ``best_effort``), ``qos_depth`` (int, 1000): the subscriptions' QoS;
 - ``max_messages`` (int, 0 = no limit), ``duration`` (double s, 0 = no limit): finish
   after that many messages or that long after the first one;
-- ``compress`` (bool, true): zstd chunk compression.
+- ``compress`` (bool, true): zstd chunk compression;
+- ``model`` (string, empty): a built-in model name or model file, written into the
+  metadata as bags made by this package carry it, so that ``sandwich evaluate`` and
+  ``sandwich plot`` know the sample time, the L2 states and the oracle without ``--model``.
 
 Topic types must be known to the rosbags Jazzy typestore (every standard interface);
 others are skipped with a warning.
@@ -24,6 +30,7 @@ others are skipped with a warning.
 from __future__ import annotations
 
 import functools
+import json
 import math
 import sys
 import threading
@@ -32,15 +39,21 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from .. import bags
 from ..errors import BagError, ConfigError, SandwichError
+from ..model import load_model
+from . import signals_noted, spin_until_signal
 from .replay_node import message_class
 
+#: messages a callback takes beyond the one it was called with
+DRAIN = 64
 #: topics never recorded unless named in ``topics``
 SKIPPED_BY_DEFAULT = ('/rosout', '/parameter_events')
 
@@ -56,9 +69,12 @@ class RecorderNode(Node):
         self.finished = threading.Event()
         try:
             self._declare()
+            custom = {bags.META_KIND: 'recording'}
+            if self.model_name:
+                model = load_model(self.model_name)
+                custom[bags.META_MODEL] = json.dumps(model.to_dict(), sort_keys=True)
             self.writer = bags.BagWriter(self.output, overwrite=self.overwrite,
-                                         compress=self.compress,
-                                         custom_data={bags.META_KIND: 'recording'}).open()
+                                         compress=self.compress, custom_data=custom).open()
         except SandwichError as err:
             name = self.get_name()
             self.destroy_node()
@@ -68,6 +84,7 @@ class RecorderNode(Node):
                                             else ReliabilityPolicy.BEST_EFFORT))
         self._qos = depth_qos
         self.subscribed: dict[str, str] = {}
+        self._subs: dict[str, Any] = {}
         self.skipped: set[str] = set()
         self.received = 0
         self.first_ns: int | None = None
@@ -93,6 +110,8 @@ class RecorderNode(Node):
         self.max_messages = int(get('max_messages', 0, 'finish after this many messages (0: no limit)'))
         self.duration = float(get('duration', 0.0, 'finish this many s after the first message'))
         self.compress = bool(get('compress', True, 'zstd chunk compression'))
+        self.model_name = str(get('model', '', 'model (built-in name or file) written into '
+                                  'the metadata (empty: none)'))
         if not self.output:
             raise ConfigError('output: required (the bag directory to create)')
         if self.qos not in ('reliable', 'best_effort'):
@@ -133,10 +152,37 @@ class RecorderNode(Node):
             with self._lock:
                 assert self.writer is not None
                 self.writer.add_topic(topic, types[0])
-            self.create_subscription(cls, topic, functools.partial(self._on_message, topic),
-                                     self._qos, raw=True)
+            self._subs[topic] = self.create_subscription(
+                cls, topic, functools.partial(self._on_callback, topic), self._qos, raw=True)
             self.subscribed[topic] = types[0]
             self.get_logger().info(f'recording {topic} ({types[0]})')
+
+    def _on_callback(self, topic: str, data: bytes) -> None:
+        self._on_message(topic, data)
+        self._take_waiting(topic, DRAIN)
+
+    def _take_waiting(self, topic: str, limit: int) -> int:
+        """Write up to ``limit`` messages already waiting on ``topic``; how many."""
+        sub = self._subs[topic]
+        for i in range(limit):
+            if self.finished.is_set():
+                return i
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, True)
+            except InvalidHandle:
+                return i
+            if taken is None:
+                return i
+            self._on_message(topic, taken[0])
+        return limit
+
+    def take_all_waiting(self) -> int:
+        """Write every message that has arrived and not been taken yet (before finishing)."""
+        total = 0
+        for topic in list(self._subs):
+            total += self._take_waiting(topic, 10 * self.qos_depth + 1000)
+        return total
 
     def _on_message(self, topic: str, data: bytes) -> None:
         now = self.get_clock().now().nanoseconds
@@ -185,21 +231,28 @@ class RecorderNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    try:
-        node = RecorderNode()
-    except SandwichError as err:
-        print(f'ERROR: {err}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        while rclpy.ok() and not node.finished.is_set():
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    """Record until SIGINT or SIGTERM (or ``max_messages`` / ``duration``); the exit code.
+
+    Either signal takes what has arrived, finishes the bag and gives 0, as does one during
+    start-up; a start-up error the user can fix prints one ``ERROR: ...`` line and gives 2.
+    """
+    with signals_noted() as pending:        # see there: a signal ends it between callbacks
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            node = RecorderNode()
+        except SandwichError as err:
+            print(f'ERROR: {err}', file=sys.stderr)
+            rclpy.try_shutdown()
+            return 2
+        try:
+            spin_until_signal(node, pending, done=node.finished.is_set)
+            if node.context.ok() and not node.finished.is_set():
+                node.take_all_waiting()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            node.destroy_node()             # finishes the bag
+            rclpy.try_shutdown()
     return 0
 
 

@@ -40,11 +40,13 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 
 from .. import bags
 from ..errors import ConfigError, SandwichError
+from . import flush_publishers, signals_noted, spin_until_signal
 
 
 class Record(NamedTuple):
@@ -253,24 +255,28 @@ class ReplayNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    try:
-        node = ReplayNode()
-    except SandwichError as err:
-        print(f'ERROR: {err}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 2
-    try:
-        if node.exit_when_done and not node.loop:
-            while rclpy.ok() and not node.finished.is_set():
-                rclpy.spin_once(node, timeout_sec=0.1)
-        else:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    """Replay until done (``exit_when_done``), or until SIGINT or SIGTERM; the exit code.
+
+    Either signal gives 0, even during start-up; a start-up error the user can fix prints
+    one ``ERROR: ...`` line and gives 2.
+    """
+    with signals_noted() as pending:        # see there: a signal ends it between callbacks
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            node = ReplayNode()
+        except SandwichError as err:
+            print(f'ERROR: {err}', file=sys.stderr)
+            rclpy.try_shutdown()
+            return 2
+        try:
+            until_done = node.exit_when_done and not node.loop
+            spin_until_signal(node, pending, done=node.finished.is_set if until_done else None)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            flush_publishers(node)          # the last messages reach every subscriber
+            node.destroy_node()
+            rclpy.try_shutdown()
     return 0
 
 

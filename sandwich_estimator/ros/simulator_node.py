@@ -37,7 +37,7 @@ from ..errors import SandwichError
 from ..model import excitation_sample
 from ..plant import Plant
 from . import conversions as conv
-from . import signals_deferred
+from . import flush_publishers, signals_noted, spin_until_signal
 from .params import (
     SIMULATOR_PARAMETERS,
     SimulatorSettings,
@@ -114,8 +114,9 @@ class SimulatorNode(Node):
     def publish_sample(self) -> int | None:
         """Step the plant once and publish sample k; its stamp in ns, or None if not yet.
 
-        Not yet: the node clock reads 0 (``use_sim_time`` before any ``/clock``), or fewer
-        than ``wait_for_subscribers`` subscribers on ``joint_states`` before the first sample.
+        Not yet: the node clock reads 0 (``use_sim_time`` before any ``/clock``), or, before
+        the first sample, fewer than ``wait_for_subscribers`` subscribers on ``joint_states``
+        or fewer than ``wait_for_truth_subscribers`` on one of the ``truth/*`` topics.
         """
         s = self.settings
         if self.t0_ns is None:
@@ -126,6 +127,12 @@ class SimulatorNode(Node):
             if self.pub_joint.get_subscription_count() < s.wait_for_subscribers:
                 self.get_logger().info(
                     f'waiting for {s.wait_for_subscribers} joint_states subscribers',
+                    throttle_duration_sec=5.0)
+                return None
+            if any(p.get_subscription_count() < s.wait_for_truth_subscribers
+                   for p in (self.pub_state, self.pub_zone, self.pub_v)):
+                self.get_logger().info(
+                    f'waiting for {s.wait_for_truth_subscribers} subscribers on each truth topic',
                     throttle_duration_sec=5.0)
                 return None
             self.t0_ns = now
@@ -167,7 +174,7 @@ def main(args: list[str] | None = None) -> int:
     A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
     line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
     """
-    with signals_deferred() as pending:     # see there: no signal while the node is built
+    with signals_noted() as pending:        # see there: a signal ends it between callbacks
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         try:
             node = SimulatorNode()
@@ -175,19 +182,14 @@ def main(args: list[str] | None = None) -> int:
             print(f'ERROR: {err}', file=sys.stderr)
             rclpy.try_shutdown()
             return 2
-    try:
-        if not pending:
-            rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM shut the context down under a callback or the executor, which
-        # then raise RCLError ('context is invalid'): a clean end all the same
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            spin_until_signal(node, pending)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            flush_publishers(node)          # the last messages reach every subscriber
+            node.destroy_node()
+            rclpy.try_shutdown()
     return 0
 
 
