@@ -49,17 +49,21 @@ def spin_until_signal(node: Any, pending: list[int], *,
     """Spin ``node`` on a SingleThreadedExecutor until ``pending`` (see :func:`signals_noted`)
     is non-empty, ``done()`` holds, or the context is shut down.
 
-    A noted signal is acted on once the current callback has finished, within ``period`` s
-    when the node is idle (Python runs signal handlers only between the executor's waits).
+    Python runs a signal handler only once the executor's wait returns, so a timer of
+    ``period`` s, which does nothing, wakes it: a noted signal is acted on once the current
+    callback has finished, within ``period`` s when the node is idle. (A timer rather than
+    a timeout on each wait: rclpy builds and destroys a timer for every wait with one.)
     """
     from rclpy.executors import SingleThreadedExecutor
 
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
+    wake = node.create_timer(period, lambda: None)
     try:
         while not pending and node.context.ok() and not (done is not None and done()):
-            executor.spin_once(timeout_sec=period)
+            executor.spin_once()
     finally:
+        node.destroy_timer(wake)
         executor.remove_node(node)
         executor.shutdown(timeout_sec=1.0)
 
