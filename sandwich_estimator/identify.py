@@ -43,6 +43,15 @@ simulation from rest over the whole input, scored on the validation samples. A r
 that is too short, whose input never reverses (the backlash is then unidentifiable), or
 that holds non-finite samples is refused with :class:`IdentifyError` (non-finite samples
 are not dropped: the dynamics need a gap-free record; cut it with ``--start``/``--stop``).
+
+**Limits (measured, issue 8).** With B22[0] = 1 the backlash widths move with the gain
+split (o, D and v scaled together against L2's one-step gain), which a record pins only
+as well as it pins L2's fast dynamics against its slow ones: for the X axis (4200
+training samples) to about ±3 % at the low noise level, while at the middle level the
+criterion is flat along that direction (D −33 … −66 % on four seeds of five, equal cost
+to 10⁻⁴). The MKF's second L2 state x22 = ŷ[k+1] − v[k] moves with the same direction,
+so the MKF with an identified model usually trails the true model's on x22 (x21, the
+velocity, fares better: 0.94 … 1.3× on the shipped bags).
 """
 
 from __future__ import annotations

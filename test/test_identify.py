@@ -2,9 +2,13 @@
 on the shipped bags and on two further models, and bad records (one ERROR line).
 
 The figures (fit within 1.2× of the true model, backlash within 10 % at the low and middle
-noise levels, MKF within 1.2× on the L2 states) are asserted where they hold; where they do
-not, the test is a strict xfail whose reason says how far and why, so it fails loudly the
-day the figure is reached.
+noise levels, MKF within 1.2× on the L2 states) are asserted where they hold on these
+records (the shipped bags, and the further models simulated with seed 0 like the bags);
+where they do not, the test is a strict xfail whose reason says how far and why, so it
+fails loudly the day the figure is reached. They are single records: over seeds 1–5 the
+fit held everywhere and the backlash at the low noise level, but at the middle level the
+key-term criterion is flat along the gain-split direction (xaxis: D −33 … −66 %), and the
+MKF ratio, dominated by x22, was above 1.2 on most seeds (see sandwich_estimator.identify).
 """
 
 from __future__ import annotations
