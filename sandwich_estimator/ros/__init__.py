@@ -94,3 +94,36 @@ def flush_publishers(node: Any, timeout_sec: float = 0.5) -> bool:
             acked = False
     return acked
 
+
+
+def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int:
+    """The ``main()`` of a node: build it, spin until SIGINT/SIGTERM, shut down; the exit code.
+
+    A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
+    line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
+    """
+    import sys
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
+
+    from ..errors import SandwichError
+
+    with signals_noted() as pending:        # see there: a signal ends it between callbacks
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            node = make_node()
+        except SandwichError as err:
+            print(f'ERROR: {err}', file=sys.stderr)
+            rclpy.try_shutdown()
+            return 2
+        try:
+            spin_until_signal(node, pending)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            flush_publishers(node)          # the last messages reach every subscriber
+            node.destroy_node()
+            rclpy.try_shutdown()
+    return 0

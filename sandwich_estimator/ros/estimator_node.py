@@ -38,11 +38,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import InvalidHandle
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
@@ -52,7 +50,6 @@ from rclpy.qos import (
     ReliabilityPolicy,
     qos_profile_sensor_data,
 )
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, UInt8
 from std_srvs.srv import Trigger
@@ -61,7 +58,7 @@ from .. import topics
 from ..errors import SandwichError
 from ..pipeline import REJECT_REASONS, EstimationPipeline, Output
 from . import conversions as conv
-from . import flush_publishers, signals_noted, spin_until_signal
+from . import run_node
 from .params import (
     ESTIMATOR_PARAMETERS,
     EstimatorSettings,
@@ -315,28 +312,8 @@ class EstimatorNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Spin one :class:`EstimatorNode` until SIGINT or SIGTERM; the exit code.
-
-    A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
-    line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
-    """
-    with signals_noted() as pending:        # see there: a signal ends it between callbacks
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            node = EstimatorNode()
-        except SandwichError as err:
-            print(f'ERROR: {err}', file=sys.stderr)
-            rclpy.try_shutdown()
-            return 2
-        try:
-            spin_until_signal(node, pending)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            flush_publishers(node)          # the last messages reach every subscriber
-            node.destroy_node()
-            rclpy.try_shutdown()
-    return 0
+    """Spin one :class:`EstimatorNode` until SIGINT or SIGTERM; the exit code (see :func:`run_node`)."""
+    return run_node(EstimatorNode, args)
 
 
 if __name__ == '__main__':

@@ -22,12 +22,9 @@ import sys
 from collections.abc import Mapping
 from typing import Any
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, UInt8
@@ -37,7 +34,7 @@ from ..errors import SandwichError
 from ..model import excitation_sample
 from ..plant import Plant
 from . import conversions as conv
-from . import flush_publishers, signals_noted, spin_until_signal
+from . import run_node
 from .params import (
     SIMULATOR_PARAMETERS,
     SimulatorSettings,
@@ -169,28 +166,8 @@ class SimulatorNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Spin one :class:`SimulatorNode` until SIGINT or SIGTERM; the exit code.
-
-    A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
-    line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
-    """
-    with signals_noted() as pending:        # see there: a signal ends it between callbacks
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            node = SimulatorNode()
-        except SandwichError as err:
-            print(f'ERROR: {err}', file=sys.stderr)
-            rclpy.try_shutdown()
-            return 2
-        try:
-            spin_until_signal(node, pending)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            flush_publishers(node)          # the last messages reach every subscriber
-            node.destroy_node()
-            rclpy.try_shutdown()
-    return 0
+    """Spin one :class:`SimulatorNode` until SIGINT or SIGTERM; the exit code (see :func:`run_node`)."""
+    return run_node(SimulatorNode, args)
 
 
 if __name__ == '__main__':
