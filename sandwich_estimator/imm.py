@@ -276,6 +276,25 @@ class IMMRunResult(RunResult):
     zone_probabilities: np.ndarray   #: (N, 3)
 
 
+def run_with_probabilities(estimator: Any, u: np.ndarray, y: np.ndarray) -> IMMRunResult:
+    """Step ``estimator`` (``imm``, ``pf``: a ``step`` and a ``zone_probabilities`` after
+    it) through a whole sequence; its :class:`RunResult` plus the probabilities (N, 3)."""
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if u.shape != y.shape or u.ndim != 1:
+        msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
+        raise ValueError(msg)
+    steps = []
+    probs = np.zeros((len(u), 3))
+    for k, (uk, yk) in enumerate(zip(u, y)):
+        steps.append(estimator.step(float(uk), float(yk)))
+        probs[k] = estimator.zone_probabilities
+    base = RunResult.stack(steps, estimator.model.n)
+    return IMMRunResult(**{f: getattr(base, f) for f in (
+        'x', 'P', 'zone', 'v', 'innovation', 'innovation_var', 'updated')},
+        zone_probabilities=probs)
+
+
 class IMMEstimator:
     """``imm``: the zone-mixture filter described in the module docstring.
 
@@ -447,20 +466,7 @@ class IMMEstimator:
 
     def run(self, u: np.ndarray, y: np.ndarray, truth: Any = None) -> IMMRunResult:
         """Step through a whole sequence; the result carries ``zone_probabilities`` (N, 3)."""
-        u = np.asarray(u, dtype=float)
-        y = np.asarray(y, dtype=float)
-        if u.shape != y.shape or u.ndim != 1:
-            msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
-            raise ValueError(msg)
-        steps = []
-        probs = np.zeros((len(u), 3))
-        for k, (uk, yk) in enumerate(zip(u, y)):
-            steps.append(self.step(float(uk), float(yk)))
-            probs[k] = self.zone_probabilities
-        base = RunResult.stack(steps, self.model.n)
-        return IMMRunResult(**{f: getattr(base, f) for f in (
-            'x', 'P', 'zone', 'v', 'innovation', 'innovation_var', 'updated')},
-            zone_probabilities=probs)
+        return run_with_probabilities(self, u, y)
 
 
 def make_imm(model: SandwichModel, config: FilterConfig | None = None) -> IMMEstimator:

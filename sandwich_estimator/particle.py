@@ -46,8 +46,8 @@ import numpy as np
 
 from .augmented import AugmentedConfig
 from .errors import ConfigError
-from .filters import FilterConfig, RunResult, StepResult, Truth, _missing
-from .imm import IMMEstimator, IMMRunResult
+from .filters import FilterConfig, StepResult, Truth, _missing
+from .imm import IMMEstimator, IMMRunResult, run_with_probabilities
 from .model import SandwichModel
 
 
@@ -244,20 +244,7 @@ class ParticleFilter:
 
     def run(self, u: np.ndarray, y: np.ndarray, truth: Any = None) -> IMMRunResult:
         """Step through a whole sequence; the result carries ``zone_probabilities`` (N, 3)."""
-        u = np.asarray(u, dtype=float)
-        y = np.asarray(y, dtype=float)
-        if u.shape != y.shape or u.ndim != 1:
-            msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
-            raise ValueError(msg)
-        steps = []
-        probs = np.zeros((len(u), 3))
-        for k, (uk, yk) in enumerate(zip(u, y)):
-            steps.append(self.step(float(uk), float(yk)))
-            probs[k] = self.zone_probabilities
-        base = RunResult.stack(steps, self.model.n)
-        return IMMRunResult(**{f: getattr(base, f) for f in (
-            'x', 'P', 'zone', 'v', 'innovation', 'innovation_var', 'updated')},
-            zone_probabilities=probs)
+        return run_with_probabilities(self, u, y)
 
 
 def make_pf(model: SandwichModel, config: FilterConfig | None = None) -> ParticleFilter:
