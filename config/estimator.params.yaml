@@ -23,4 +23,8 @@
     qos: reliable           # reliable | sensor_data (best effort, for sensor-data publishers; read-only)
     qos_depth: 1000         # history depth of the reliable subscription and of the outputs (read-only)
     diagnostics_period: 1.0 # s between /diagnostics messages
-    stale_timeout: 2.0      # s without samples before /diagnostics reports STALE
+    stale_timeout: 2.0      # s without samples (node clock; sim time with use_sim_time) before /diagnostics reports STALE
+    nis_gate: 0.0           # innovation gate on nu²/S, e.g. 8.81 (chi²₁ 99.7 %): above it a sample is an outlier, predicted only; 0: off (read-only)
+    gate_limit: 50          # after this many outliers in a row, P is inflated and the sample used (counted as inflations; read-only)
+    psd_every: 16           # every this many steps P must pass a PSD (Cholesky) test, else re-initialise; 0: never (read-only)
+    backward_restart: 1.0   # s: a clock jump back, or stamps back (3 in a row), by more than this restart the filter; 0: never (read-only)

@@ -48,6 +48,14 @@ class PipelineConfig:
     semi-definiteness (smallest eigenvalue > −1e-12 · max diag P) besides the every-step
     finite and symmetric tests; 0: never.  A failed test re-initialises the filter
     (``unhealthy``).
+    max_abs_voltage (V), max_abs_velocity (m/s): a sample value beyond is as unusable as a
+    non-finite one (a flipped exponent bit, a driver's sentinel such as 1e300) and counted
+    the same way (``bad_voltage``, ``bad_velocity``); the defaults, 1e6, are far above any
+    stage's and far below where the filter's arithmetic would overflow.
+    backward_restart (s): time going back starts a new timeline (:meth:`EstimationPipeline.feed`):
+    :data:`RESTART_CONFIRM` samples in a row stamped more than this before the last one,
+    each later than the one before (a restarted source, a looped bag), or one such sample
+    after :meth:`~EstimationPipeline.clock_went_back`; 0: never (they are old stamps).
     """
 
     filter: str = 'mkf'
@@ -57,6 +65,9 @@ class PipelineConfig:
     nis_gate: float | None = None
     gate_limit: int = 50
     psd_every: int = 16
+    backward_restart: float = 1.0
+    max_abs_voltage: float = 1e6
+    max_abs_velocity: float = 1e6
 
     def __post_init__(self) -> None:
         if not isinstance(self.filter, str) or self.filter not in ESTIMATORS or (
@@ -76,6 +87,15 @@ class PipelineConfig:
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
                 msg = f'{key}: expected an integer ≥ {low}, found {value!r}'
                 raise ConfigError(msg)
+        for key in ('max_abs_voltage', 'max_abs_velocity'):
+            value = getattr(self, key)
+            if not (_real(value) and math.isfinite(value) and value > 0.0):
+                msg = f'{key}: expected a finite number > 0, found {value!r}'
+                raise ConfigError(msg)
+        back = self.backward_restart
+        if not (_real(back) and math.isfinite(back) and back >= 0.0):
+            msg = f'backward_restart: expected a finite number ≥ 0 (s; 0: never), found {back!r}'
+            raise ConfigError(msg)
         gate = self.nis_gate
         if gate is not None and not (_real(gate) and math.isfinite(gate) and gate >= 0.0):
             msg = f'nis_gate: expected None, 0 (no gate) or a finite number > 0, found {gate!r}'
@@ -93,6 +113,21 @@ class Output(NamedTuple):
     stamp_ns: int
     result: StepResult
     rejected: str | None    #: why the sample's measurement or input was not used, else None
+    #: the estimator's zone probabilities after the step (imm, pf), else None
+    probabilities: np.ndarray | None = None
+
+
+#: samples in a row stamped ``backward_restart`` before the last one that restart the filter
+RESTART_CONFIRM = 3
+
+
+class _Held(NamedTuple):
+    """A sample held by :meth:`EstimationPipeline.feed` as the possible start of a new timeline."""
+
+    stamp_ns: int
+    u: float
+    velocity: float
+    tag: Any
 
 
 #: codes of :attr:`Batch.rejected` (0: the sample was used as it came)
@@ -116,6 +151,7 @@ class Counters(NamedTuple):
     nis_sum: float
     nis_count: int
     inflations: int = 0      #: gate lock-outs ended by inflating P (:class:`PipelineConfig`)
+    restarts: int = 0        #: new timelines: time went back (:meth:`EstimationPipeline.feed`)
 
     @property
     def skipped(self) -> int:
@@ -144,6 +180,8 @@ class Batch(NamedTuple):
     updated: np.ndarray         #: (m,) bool
     rejected: np.ndarray        #: (m,) int8 codes into :data:`BATCH_REJECTED`
     snapshots: list[Counters]   #: the counters after each requested position
+    #: (m, 3) the estimator's ``zone_probabilities`` after each sample (imm, pf), else None
+    probabilities: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -160,15 +198,27 @@ class EstimationPipeline:
         self.period_ns = int(round(model.sample_time * 1e9))
         self._gate = float(self.config.nis_gate or 0.0)      # 0.0: no gate
         self._psd_every = int(self.config.psd_every)
+        #: None, or a recorder told of every estimator step that stands and every
+        #: re-initialisation (:class:`.smoother.Trace`: what the RTS smoother needs)
+        self.trace: Any = None
+        self._has_probs = getattr(self.estimator, 'zone_probabilities', None) is not None
+        back = self.config.backward_restart
+        self._restart_ns = int(back * 1e9) if back > 0 else None
+        self._held: list[_Held] = []
+        self._clock_back = False
         self.reset_counters()
         self.reset()
 
     def reset(self) -> None:
         """Re-initialise the filter; the next sample starts it afresh (counters kept)."""
         self.estimator.reset()
+        if self.trace is not None:
+            self.trace.reset()
         self.last_stamp_ns: int | None = None
         self.last_u = 0.0
         self.outliers_in_row = 0    # consecutive gate rejections
+        self._held = []             # samples held as a possible new timeline (feed)
+        self._clock_back = False    # the clock went back; the data has not yet
 
     def reset_counters(self) -> None:
         self.samples = 0            # samples received
@@ -180,6 +230,7 @@ class EstimationPipeline:
         self.nis_sum = 0.0
         self.nis_count = 0
         self.inflations = 0         # gate lock-outs ended by inflating P
+        self.restarts = 0           # new timelines (time went back)
 
     @property
     def skipped(self) -> int:
@@ -188,6 +239,63 @@ class EstimationPipeline:
     @property
     def mean_nis(self) -> float:
         return self.nis_sum / self.nis_count if self.nis_count else math.nan
+
+    # ------------------------------------------------------------------ time going back
+    @property
+    def held(self) -> int:
+        """Samples :meth:`feed` holds now as the possible start of a new timeline."""
+        return len(self._held)
+
+    def feed(self, stamp_ns: int, u: float, velocity: float, tag: Any = None
+             ) -> list[tuple[Any, Output | None]]:
+        """:meth:`process` with the restart rule for time going back; what it gives for
+        this sample and any held before it, as ``(tag, output or None)`` in order.
+
+        A sample stamped more than ``backward_restart`` before the last one is held (nothing
+        returned yet); :data:`RESTART_CONFIRM` of them in a row, each later than the one
+        before, or one after :meth:`clock_went_back`, start a new timeline: the filter is
+        re-initialised (``restarts``) and the held samples are its first ones, so a looped
+        bag gives the same estimates in every loop.  A sample that does not continue them
+        (a single corrupt stamp far back) lets them go to :meth:`process` as the old
+        stamps they are (dropped, ``old_stamp``).  This is what the live node and the bag
+        tools call.
+        """
+        back = self._restart_ns
+        last = self.last_stamp_ns
+        held = self._held
+        far_back = back is not None and last is not None and 0 < stamp_ns < last - back
+        if not held and not far_back:
+            self._clock_back = False            # (the data did not go back with the clock)
+            return [(tag, self.process(stamp_ns, u, velocity))]
+        if far_back and (not held or stamp_ns > held[-1].stamp_ns):
+            held.append(_Held(stamp_ns, u, velocity, tag))
+            if self._clock_back or len(held) >= RESTART_CONFIRM:
+                return self.restart()
+            return []
+        self._held = []
+        out = [(h.tag, self.process(h.stamp_ns, h.u, h.velocity)) for h in held]
+        out.append((tag, self.process(stamp_ns, u, velocity)))
+        return out
+
+    def restart(self) -> list[tuple[Any, Output | None]]:
+        """A new timeline: re-initialise the filter (``restarts``), then take the held
+        samples (what :meth:`process` gives for each, as :meth:`feed`)."""
+        held = self._held
+        self.reset()
+        self.restarts += 1
+        return [(h.tag, self.process(h.stamp_ns, h.u, h.velocity)) for h in held]
+
+    def clock_went_back(self) -> list[tuple[Any, Output | None]]:
+        """The clock the samples are stamped on jumped back (the live node's clock jump
+        callback): restart now with the held samples, or at the next sample stamped
+        ``backward_restart`` back; nothing happens if the data's stamps do not go back."""
+        if self._restart_ns is None:
+            return []
+        if self._held:
+            return self.restart()
+        if self.last_stamp_ns is not None:
+            self._clock_back = True
+        return []
 
     def process(self, stamp_ns: int, u: float, velocity: float) -> Output | None:
         """Handle one received sample; ``None`` if it was dropped (counted in ``rejected``)."""
@@ -207,20 +315,25 @@ class EstimationPipeline:
             if (stamp_ns - last) > self.config.gap_factor * self.period_ns and steps > 1:
                 self.gaps += 1
                 missing = steps - 1
+                trace = self.trace
                 if missing > self.config.max_fill:
                     self.resets += 1
                     self.estimator.reset()
+                    if trace is not None:
+                        trace.reset()
                 else:
                     for _ in range(missing):    # predict-only, the last input held
-                        self.estimator.step(self.last_u, None)
+                        filled = self.estimator.step(self.last_u, None)
+                        if trace is not None:
+                            trace.step(filled, output=False)
                     self.lost += missing
         rejected: str | None = None
         u = float(u)
-        if not math.isfinite(u):
+        if not abs(u) <= self.config.max_abs_voltage:          # NaN fails it too
             rejected = 'bad_voltage'
             u = self.last_u
         y: float | None = float(velocity) * self.model.velocity_scale
-        if rejected or not math.isfinite(y):
+        if rejected or not abs(float(velocity)) <= self.config.max_abs_velocity:
             rejected = rejected or 'bad_velocity'
             y = None
         if rejected:
@@ -235,7 +348,11 @@ class EstimationPipeline:
             self.resets += 1
             self.rejected['unhealthy'] += 1
             self.estimator.reset()
+            if self.trace is not None:
+                self.trace.reset()
             result = self.estimator.step(u, None if rejected else y)
+        if self.trace is not None:
+            self.trace.step(result, output=True)
         self.last_stamp_ns = stamp_ns
         self.last_u = u
         self.steps += 1
@@ -243,6 +360,9 @@ class EstimationPipeline:
             # ν²/S as a product: `ν ** 2` raises OverflowError for a huge (corrupt) ν
             self.nis_sum += result.innovation * result.innovation / result.innovation_var
             self.nis_count += 1
+        if self._has_probs:
+            probs = self.estimator.zone_probabilities  # type: ignore[attr-defined]
+            return Output(stamp_ns, result, rejected, None if probs is None else probs.copy())
         return Output(stamp_ns, result, rejected)
 
     def _gated_step(self, u: float, y: float) -> tuple[StepResult, str | None]:
@@ -269,6 +389,8 @@ class EstimationPipeline:
         factor = (nu * nu / self._gate - R) / (S - R) if S > R else math.inf
         if _inflate(est, max(factor, 1.0) if math.isfinite(factor) else 1e6):
             self.inflations += 1
+            if self.trace is not None:
+                self.trace.prior_changed()
         self.outliers_in_row = 0
         return est.step(u, y), None
 
@@ -277,7 +399,7 @@ class EstimationPipeline:
         """A snapshot of the counters."""
         return Counters(self.config.filter, self.samples, self.steps, self.gaps, self.lost,
                         self.resets, dict(self.rejected), self.nis_sum, self.nis_count,
-                        self.inflations)
+                        self.inflations, self.restarts)
 
     def _whole_sequence_ok(self) -> bool:
         """Whether the estimator's ``run`` is its ``step`` in a loop, bit for bit: the paper's
@@ -287,7 +409,8 @@ class EstimationPipeline:
         est = self.estimator
         return (type(est) is SwitchedKalmanFilter and est.name in ('mkf', 'mkf_paper', 'kf')
                 and getattr(est, '_scalar', None) is not None
-                and not self._gate)             # the gate decides sample by sample
+                and not self._gate              # the gate decides sample by sample
+                and self.trace is None)         # the smoother's record, step by step
 
     def process_many(self, stamp_ns: Any, u: Any, velocity: Any,
                      snapshots: Sequence[int] = ()) -> Batch:
@@ -318,6 +441,9 @@ class EstimationPipeline:
         out_S = np.empty(N)
         out_upd = np.empty(N, dtype=bool)
         out_rej = np.zeros(N, dtype=np.int8)
+        # the zone probabilities (imm, pf) after each sample, as the live node publishes them
+        out_p = (np.empty((N, 3)) if getattr(self.estimator, 'zone_probabilities', None)
+                 is not None else None)
         have = np.zeros(N, dtype=bool)
         snaps = sorted(int(p) for p in snapshots if 0 <= int(p) < N)
         taken: list[Counters] = []
@@ -330,26 +456,38 @@ class EstimationPipeline:
                 taken.append(self.counters())
                 si += 1
 
+        #: outputs given at position k for other samples than k alone (a restart takes
+        #: the held samples: :meth:`feed`), in order; they get the row position k
+        extra: dict[int, list[Output]] = {}
+
         def one(k: int) -> None:
-            o = self.process(int(stamps[k]), float(us[k]), float(vel[k]))
-            if o is not None:
-                r = o.result
-                out_x[k] = r.x
-                out_P[k] = r.P
-                out_z[k] = r.zone
-                out_v[k] = r.v
-                out_nu[k] = r.innovation
-                out_S[k] = r.innovation_var
-                out_upd[k] = r.updated
-                out_rej[k] = BATCH_REJECTED.index(o.rejected)
-                have[k] = True
+            outs = self.feed(int(stamps[k]), float(us[k]), float(vel[k]), k)
+            if len(outs) == 1 and outs[0][0] == k:
+                o = outs[0][1]
+                if o is not None:
+                    r = o.result
+                    out_x[k] = r.x
+                    out_P[k] = r.P
+                    out_z[k] = r.zone
+                    out_v[k] = r.v
+                    out_nu[k] = r.innovation
+                    out_S[k] = r.innovation_var
+                    out_upd[k] = r.updated
+                    out_rej[k] = BATCH_REJECTED.index(o.rejected)
+                    if out_p is not None:
+                        out_p[k] = o.probabilities
+                    have[k] = True
+            elif outs:
+                extra[k] = [o for _, o in outs if o is not None]
             snap_through(k)
 
         k = 0
         if self._whole_sequence_ok() and N >= MIN_STRETCH:
             period = self.period_ns
             limit = self.config.gap_factor * period
-            good = (stamps > 0) & np.isfinite(us) & np.isfinite(ys)
+            with np.errstate(invalid='ignore'):    # NaN fails the bounds, as in process
+                good = ((stamps > 0) & (np.abs(us) <= self.config.max_abs_voltage)
+                        & (np.abs(vel) <= self.config.max_abs_velocity))
             d = stamps[1:] - stamps[:-1]
             with np.errstate(invalid='ignore', over='ignore'):
                 steps = np.rint(d / period)
@@ -381,12 +519,51 @@ class EstimationPipeline:
         for i in range(k, N):
             one(i)
         idx = np.flatnonzero(have)
+        if extra:
+            return self._with_extra(idx, extra, stamps, out_x, out_P, out_z, out_v, out_nu,
+                                    out_S, out_upd, out_rej, out_p, taken)
         return Batch(idx, stamps[idx], out_x[idx], out_P[idx], out_z[idx], out_v[idx],
-                     out_nu[idx], out_S[idx], out_upd[idx], out_rej[idx], taken)
+                     out_nu[idx], out_S[idx], out_upd[idx], out_rej[idx], taken,
+                     None if out_p is None else out_p[idx])
+
+    @staticmethod
+    def _with_extra(idx: np.ndarray, extra: dict[int, list[Output]], stamps: np.ndarray,
+                    *cols: Any) -> Batch:
+        """The :class:`Batch` of :meth:`process_many` when restarts gave several outputs
+        at one position (rows in output order; their ``index`` is that position)."""
+        out_x, out_P, out_z, out_v, out_nu, out_S, out_upd, out_rej, out_p, taken = cols
+        rows: list[tuple[int, int, Any, Any, int, float, float, float, bool, int, Any]] = []
+        for k in idx:
+            k = int(k)
+            rows.append((k, int(stamps[k]), out_x[k], out_P[k], int(out_z[k]), out_v[k],
+                         out_nu[k], out_S[k], bool(out_upd[k]), int(out_rej[k]),
+                         None if out_p is None else out_p[k]))
+        for k, outs in extra.items():
+            for o in outs:
+                r = o.result
+                rows.append((k, o.stamp_ns, r.x, r.P, int(r.zone), r.v, r.innovation,
+                             r.innovation_var, bool(r.updated), BATCH_REJECTED.index(o.rejected),
+                             o.probabilities))
+        rows.sort(key=lambda row: row[0])         # stable: the outputs at k stay in order
+        n = out_x.shape[1]
+        m = len(rows)
+        return Batch(
+            np.array([r[0] for r in rows], dtype=np.int64),
+            np.array([r[1] for r in rows], dtype=np.int64),
+            np.array([r[2] for r in rows], dtype=float).reshape(m, n),
+            np.array([r[3] for r in rows], dtype=float).reshape(m, n, n),
+            np.array([r[4] for r in rows], dtype=np.int64),
+            np.array([r[5] for r in rows], dtype=float),
+            np.array([r[6] for r in rows], dtype=float),
+            np.array([r[7] for r in rows], dtype=float),
+            np.array([r[8] for r in rows], dtype=bool),
+            np.array([r[9] for r in rows], dtype=np.int8),
+            taken,
+            None if out_p is None else np.array([r[10] for r in rows], dtype=float).reshape(m, 3))
 
     def _takes_plainly(self, stamp_ns: int) -> bool:
         """Whether :meth:`process` takes a sample at this stamp without any special case."""
-        if stamp_ns <= 0:
+        if stamp_ns <= 0 or self._held or self._clock_back:
             return False
         last = self.last_stamp_ns
         if last is None:

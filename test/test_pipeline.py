@@ -192,3 +192,98 @@ def test_a_healthy_filter_is_never_reset(name: str, q, r, p0: float) -> None:
     for k, (u, y) in enumerate(zip(sim.u, sim.y)):
         pipe.process(T0 + k * pipe.period_ns, float(u), float(y) / m.velocity_scale)
     assert (pipe.resets, pipe.skipped, pipe.steps) == (0, 0, 3000), dict(pipe.rejected)
+
+
+# --------------------------------------------------------------------------- time going back
+
+
+def _looped(N: int = 120, plays: int = 3, seed: int = 3):
+    """A record of N samples played ``plays`` times with its own stamps (a looped bag)."""
+    m, sim = _sim(N=N, seed=seed)
+    period = round(m.sample_time * 1e9)
+    stamps = np.tile(T0 + period * np.arange(N, dtype=np.int64), plays)
+    u = np.tile(sim.u, plays)
+    vel = np.tile(sim.y / m.velocity_scale, plays)
+    return m, stamps, u, vel
+
+
+@pytest.mark.parametrize('filt', ['mkf', 'imm'])
+def test_a_looped_record_restarts_the_filter_and_every_loop_equals_the_first(filt: str) -> None:
+    """feed(): the three samples stamped > backward_restart back are held, then the filter
+    starts afresh with them: every loop gives the first loop's estimates exactly."""
+    N, plays = 120, 3
+    m, stamps, u, vel = _looped(N, plays)
+    pipe = EstimationPipeline(m, PipelineConfig(filter=filt))
+    outs = []
+    for k in range(len(stamps)):
+        for tag, o in pipe.feed(int(stamps[k]), float(u[k]), float(vel[k]), k):
+            assert o is not None
+            outs.append((tag, o))
+    assert pipe.restarts == plays - 1 and pipe.held == 0 and not pipe.rejected
+    assert [tag for tag, _ in outs] == list(range(N * plays))
+    xs = np.array([o.result.x for _, o in outs]).reshape(plays, N, -1)
+    for loop in range(1, plays):
+        assert np.max(np.abs(xs[loop] - xs[0])) == 0.0
+    if filt == 'imm':
+        probs = np.array([o.probabilities for _, o in outs]).reshape(plays, N, 3)
+        assert np.max(np.abs(probs[2] - probs[0])) == 0.0
+    assert pipe.counters().restarts == plays - 1
+
+
+def test_a_single_stamp_far_back_is_an_old_stamp_not_a_restart() -> None:
+    m, stamps, u, vel = _looped(N=60, plays=1)
+    stamps = stamps.copy()
+    stamps[40] -= 10 * 10**9                     # one corrupt stamp, 10 s back
+    stamps[50] -= 10 * 10**9
+    stamps[51] -= 10 * 10**9                     # two in a row: still not three
+    pipe = EstimationPipeline(m, PipelineConfig(filter='mkf'))
+    ref = EstimationPipeline(m, PipelineConfig(filter='mkf', backward_restart=0.0))
+    got = [o for k in range(60) for _, o in pipe.feed(int(stamps[k]), float(u[k]), float(vel[k]))]
+    want = [ref.process(int(stamps[k]), float(u[k]), float(vel[k])) for k in range(60)]
+    assert pipe.restarts == 0 and dict(pipe.rejected) == {'old_stamp': 3} == dict(ref.rejected)
+    assert [o is None for o in got] == [o is None for o in want]
+    for a, b in zip(got, want):
+        if a is not None:
+            assert np.array_equal(a.result.x, b.result.x)
+
+
+def test_a_clock_jump_restarts_at_the_first_sample_stamped_back() -> None:
+    m, stamps, u, vel = _looped(N=100, plays=2)
+    pipe = EstimationPipeline(m, PipelineConfig(filter='mkf'))
+    for k in range(100):
+        pipe.feed(int(stamps[k]), float(u[k]), float(vel[k]))
+    assert pipe.clock_went_back() == []          # nothing held: wait for the data
+    outs = pipe.feed(int(stamps[100]), float(u[100]), float(vel[100]))
+    assert pipe.restarts == 1 and len(outs) == 1 and outs[0][1] is not None
+    first = EstimationPipeline(m, PipelineConfig(filter='mkf')).process(
+        int(stamps[0]), float(u[0]), float(vel[0]))
+    assert np.array_equal(outs[0][1].result.x, first.result.x)
+    # a clock jump while the data did not go back changes nothing
+    pipe2 = EstimationPipeline(m, PipelineConfig(filter='mkf'))
+    for k in range(100):
+        pipe2.feed(int(stamps[k]), float(u[k]), float(vel[k]))
+    pipe2.clock_went_back()
+    pipe2.feed(int(stamps[99]) + pipe2.period_ns, 0.0, 0.0)
+    assert pipe2.restarts == 0
+
+
+@pytest.mark.parametrize('block', [7, 61, 119, 120, 121, 1000])
+def test_process_many_takes_the_restarts_as_feed_does_for_any_block_split(block: int) -> None:
+    """The bulk path (whole-sequence stretches) restarts where feed() does, also when the
+    held samples straddle two blocks; the rows of a restart get its position as index."""
+    N, plays = 120, 3
+    m, stamps, u, vel = _looped(N, plays)
+    ref = EstimationPipeline(m, PipelineConfig(filter='mkf'))
+    want = [o for k in range(len(stamps))
+            for _, o in ref.feed(int(stamps[k]), float(u[k]), float(vel[k]))]
+    pipe = EstimationPipeline(m, PipelineConfig(filter='mkf'))
+    got_stamps, got_x = [], []
+    for b0 in range(0, len(stamps), block):
+        sl = slice(b0, b0 + block)
+        b = pipe.process_many(stamps[sl], u[sl], vel[sl])
+        assert np.all(np.diff(b.index) >= 0)
+        got_stamps.extend(b.stamp_ns.tolist())
+        got_x.extend(b.x)
+    assert pipe.restarts == ref.restarts == plays - 1
+    assert got_stamps == [o.stamp_ns for o in want]
+    assert np.max(np.abs(np.array(got_x) - np.array([o.result.x for o in want]))) <= 1e-9

@@ -143,6 +143,34 @@ def test_nan_and_inf_samples_are_counted_predicted_only_and_cost_little_accuracy
     _assert_same_as_process_many(m, PipelineConfig(), stamps, u, vel, outs, pipe)
 
 
+def test_absurd_finite_values_are_counted_like_non_finite_ones() -> None:
+    """A flipped exponent byte turns 0.5 V into ≈ 1e154 V; a driver may send 1e300 as a
+    sentinel.  Beyond max_abs_voltage / max_abs_velocity (1e6) a value counts as bad, as
+    NaN does: the same estimates as with NaN there, bit for bit, all of a physical size;
+    the bulk path agrees."""
+    N = 2000
+    m, sim = _xaxis(N)
+    u = sim.u.copy()
+    vel = sim.y / m.velocity_scale
+    u[[300, 900]] = [0.5 * 2.0 ** 510, -1e300]
+    vel[[500, 1500]] = [1e7, -1e300]
+    pipe = EstimationPipeline(m)
+    stamps = T0 + np.arange(N) * pipe.period_ns
+    outs = _feed(pipe, stamps, u, vel)
+    assert dict(pipe.rejected) == {'bad_voltage': 2, 'bad_velocity': 2}
+    x, P = _stack(outs)
+    u_nan, vel_nan = u.copy(), vel.copy()
+    u_nan[[300, 900]] = math.nan
+    vel_nan[[500, 1500]] = math.nan
+    xn, Pn = _stack(_feed(EstimationPipeline(m), stamps, u_nan, vel_nan))
+    np.testing.assert_array_equal(x, xn)
+    np.testing.assert_array_equal(P, Pn)
+    assert np.max(np.abs(x)) < 1e3 and math.isfinite(pipe.mean_nis)
+    _assert_same_as_process_many(m, PipelineConfig(), stamps, u, vel, outs, pipe)
+    with pytest.raises(ConfigError, match=r'^max_abs_voltage: expected a finite number > 0'):
+        PipelineConfig(max_abs_voltage=math.inf)
+
+
 # --------------------------------------------------------------------------- item 3
 
 

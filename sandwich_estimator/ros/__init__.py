@@ -16,6 +16,18 @@ from typing import Any
 #: the signals that end a node executable
 SHUTDOWN_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
+#: the ``pending`` lists of the active :func:`signals_noted` blocks (innermost last)
+_NOTED: list[list[int]] = []
+
+
+def shutdown_requested() -> bool:
+    """Whether SIGINT or SIGTERM was noted by the active :func:`signals_noted` block.
+
+    A callback that loops over many items (the estimator's drain of waiting samples)
+    checks it between items, so that the node ends within one item, not one callback.
+    """
+    return bool(_NOTED and _NOTED[-1])
+
 
 @contextlib.contextmanager
 def signals_noted() -> Iterator[list[int]]:
@@ -37,9 +49,11 @@ def signals_noted() -> Iterator[list[int]]:
         pending.append(signum)
 
     previous = {s: signal.signal(s, note) for s in SHUTDOWN_SIGNALS}
+    _NOTED.append(pending)
     try:
         yield pending
     finally:
+        _NOTED.remove(pending)
         for s, handler in previous.items():
             signal.signal(s, handler)
 
@@ -93,7 +107,6 @@ def flush_publishers(node: Any, timeout_sec: float = 0.5) -> bool:
         except Exception:       # noqa: BLE001 (a destroyed publisher, a shut-down context)
             acked = False
     return acked
-
 
 
 def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int:

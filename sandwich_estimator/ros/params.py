@@ -143,8 +143,24 @@ ESTIMATOR_PARAMETERS: tuple[ParamSpec, ...] = (
               'of the published topics.', read_only=True, low=1, high=100_000),
     ParamSpec('diagnostics_period', 1.0, 'Seconds between /diagnostics messages.',
               low=0.1, high=3600.0),
-    ParamSpec('stale_timeout', 2.0, 'Seconds without a sample before /diagnostics reports '
-              'STALE.', low=0.1, high=3600.0),
+    ParamSpec('stale_timeout', 2.0, 'Seconds without a sample, on the node clock (sim time '
+              'with use_sim_time), before /diagnostics reports STALE; a diagnostics period '
+              'without samples before that is WARN.', low=0.1, high=3600.0),
+    ParamSpec('nis_gate', 0.0, 'Innovation gate on nu^2/S: a sample above it is an outlier, '
+              'taken as predict-only (8.81 = chi2(1) 99.7 %); 0: no gate.',
+              read_only=True, low=0.0, high=1.0e6),
+    ParamSpec('gate_limit', 50, 'After this many outliers in a row the filter is taken to be '
+              'wrong: P is inflated so that the sample passes the gate, and it is used '
+              '(counted as inflations).', read_only=True, low=1, high=1_000_000),
+    ParamSpec('psd_every', 16, 'Every this many steps P must pass a Cholesky test of positive '
+              'semi-definiteness (else the filter is re-initialised, unhealthy); 0: never.',
+              read_only=True, low=0, high=1_000_000),
+    ParamSpec('backward_restart', 1.0, 'Seconds: a backward jump of the node clock by more than '
+              'this (a looped bag under use_sim_time), or samples stamped more than this before '
+              'the last one (three in a row, each later than the one before), start a new '
+              'timeline: the filter is re-initialised and those samples taken; smaller steps '
+              'back are old samples, dropped. 0: never (every earlier stamp is dropped).',
+              read_only=True, low=0.0, high=1.0e6),
 )
 
 #: simulator excitations: the model's own, the two of DESIGN §3, or a drive_voltage topic
@@ -226,7 +242,10 @@ def estimator_settings(values: Mapping[str, Any], *,
     filter_config = FilterConfig(Q=values['q'] or None, R=values['r'] or None)
     filter_config.resolve(model)
     pipeline = PipelineConfig(filter=values['filter'], filter_config=filter_config,
-                              gap_factor=values['gap_factor'], max_fill=values['max_fill'])
+                              gap_factor=values['gap_factor'], max_fill=values['max_fill'],
+                              nis_gate=values['nis_gate'] or None,
+                              gate_limit=values['gate_limit'], psd_every=values['psd_every'],
+                              backward_restart=values['backward_restart'])
     return EstimatorSettings(model=model, joint=values['joint'], pipeline=pipeline,
                              qos=values['qos'], qos_depth=values['qos_depth'],
                              diagnostics_period=values['diagnostics_period'],

@@ -6,8 +6,10 @@ recorded topic, at ``t_wall = t_start + (t_log − t_first) / rate``.  Parameter
 
 - ``bag`` (string, required): the bag;
 - ``rate`` (double, 1.0): playback speed factor;
-- ``loop`` (bool, false): start again at the end (stamps repeat; the estimator counts
-  them as old samples, as it would with ``ros2 bag play --loop``);
+- ``loop`` (bool, false): start again at the end (stamps repeat, and with ``clock`` the
+  clock jumps back: the estimator restarts its filter, see ``backward_restart``);
+  ``play_count`` (int, 0): with ``loop``, stop after the bag was played this many times
+  in all (0: loop until stopped);
 - ``start_offset`` (double, 0.0): seconds of the bag skipped at the start;
 - ``topics`` (string array, all): the topics to publish;
 - ``clock`` (bool, false): publish ``/clock`` (rosgraph_msgs/Clock) with the log time of
@@ -18,7 +20,7 @@ recorded topic, at ``t_wall = t_start + (t_log − t_first) / rate``.  Parameter
   ``wait_timeout`` (double, 0 = no limit): start anyway after that many seconds;
 - ``qos_depth`` (int, 100): history depth of the (reliable) publishers;
 - ``exit_when_done`` (bool, true): ``main`` returns once everything is published and
-  acknowledged (never with ``loop``).
+  acknowledged (with ``loop`` only when ``play_count`` limits it).
 
 Playback runs in a thread of its own; the executor only serves the node's services.
 """
@@ -90,6 +92,7 @@ class ReplayNode(Node):
     bag: str
     rate: float
     loop: bool
+    play_count: int
     start_offset: float
     topic_selection: list[str]
     publish_clock: bool
@@ -149,6 +152,7 @@ class ReplayNode(Node):
         self.bag = str(get('bag', '', 'rosbag2 directory or .mcap file to replay'))
         self.rate = float(get('rate', 1.0, 'playback speed factor (> 0)'))
         self.loop = bool(get('loop', False, 'start again at the end'))
+        self.play_count = int(get('play_count', 0, 'with loop: plays in all (0: no limit)'))
         self.start_offset = float(get('start_offset', 0.0, 'seconds of the bag skipped'))
         self.topic_selection = get_list('topics', 'topics to publish (default all)')
         self.publish_clock = bool(get('clock', False, 'publish /clock with the bag time'))
@@ -169,6 +173,8 @@ class ReplayNode(Node):
             raise ConfigError(f'wait_for_subscribers: expected ≥ 0, found {self.wait_for_subscribers}')
         if not (math.isfinite(self.wait_timeout) and self.wait_timeout >= 0):
             raise ConfigError(f'wait_timeout: expected a number ≥ 0, found {self.wait_timeout!r}')
+        if self.play_count < 0:
+            raise ConfigError(f'play_count: expected ≥ 0, found {self.play_count}')
         if self.qos_depth < 1:
             raise ConfigError(f'qos_depth: expected ≥ 1, found {self.qos_depth}')
 
@@ -208,7 +214,8 @@ class ReplayNode(Node):
                 if not self._play_once():
                     return
                 self.loops += 1
-                if not self.loop or not self.records:
+                if not self.loop or not self.records or (
+                        self.play_count and self.loops >= self.play_count):
                     break
             for pub in self.pubs.values():
                 pub.wait_for_all_acked(Duration(seconds=5.0))
@@ -269,7 +276,7 @@ def main(args: list[str] | None = None) -> int:
             rclpy.try_shutdown()
             return 2
         try:
-            until_done = node.exit_when_done and not node.loop
+            until_done = node.exit_when_done and (not node.loop or node.play_count > 0)
             spin_until_signal(node, pending, done=node.finished.is_set if until_done else None)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
