@@ -26,6 +26,15 @@ Innovation topic.  Besides DESIGN §5's ``~/state``, ``~/covariance``, ``~/zone`
 what ``sandwich evaluate`` needs for the NIS ν²/S without the input bag or the model.
 Topics without a header (covariance, zone, backlash output) are tied to the state of the
 same sample by their log time: equal in bags written here, nearest in recorded live runs.
+
+Zone probabilities and smoothed estimates.  For imm and pf an estimate bag carries
+``~/zone_probabilities`` as the live node publishes it (Float64MultiArray, one dim ``zone``
+of size 3: p(up), p(memory), p(down), the estimator's after the sample).  ``sandwich
+estimate --smooth`` adds, per estimator, the fixed-interval RTS smoothed estimates under
+``~/smoothed/state``, ``~/smoothed/covariance`` and ``~/smoothed/backlash_output`` (no
+zone, no innovation: those are the filter's), one per online estimate and stamped like it;
+:func:`read_estimates` gives them as the namespace ``<ns>/smoothed`` with
+``smoothed_from = <ns>``.
 """
 
 from __future__ import annotations
@@ -36,23 +45,24 @@ import json
 import math
 import os
 import shutil
+import stat
 import statistics
 import struct
 import sys
 import tempfile
 import zlib
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from . import cdr, fast, topics
-from .errors import BagError, SandwichError
+from .errors import BagError, ConfigError, SandwichError
 from .filters import FilterConfig, make_estimator
 from .model import ZONES, SandwichModel, excitation_input, load_model, model_from_dict
 from .pipeline import Batch, Counters, EstimationPipeline, PipelineConfig
@@ -163,6 +173,20 @@ def covariance_array(P: np.ndarray) -> bytes:
         layout=layout, data=np.ascontiguousarray(P, dtype=np.float64).reshape(-1)))
 
 
+def zone_probabilities_array(p: ArrayLike) -> bytes:
+    """std_msgs/Float64MultiArray of ``~/zone_probabilities``: (p(up), p(memory), p(down)),
+    one dim labelled ``zone`` of size 3, as the live node publishes it."""
+    types = typestore().types
+    dim = types['std_msgs/msg/MultiArrayDimension']
+    data = np.ascontiguousarray(p, dtype=np.float64).reshape(-1)
+    if data.shape != (3,):
+        msg = f'zone probabilities: expected 3 values, found {data.size}'
+        raise ValueError(msg)
+    layout = types['std_msgs/msg/MultiArrayLayout'](
+        dim=[dim(label=topics.ZONE_PROBABILITIES_DIM, size=3, stride=3)], data_offset=0)
+    return serialize(types[FLOAT64_ARRAY](layout=layout, data=data))
+
+
 def diagnostic_array(stamp_ns: int, statuses: Sequence[tuple[int, str, str, str, Mapping[str, str]]]
                      ) -> bytes:
     """diagnostic_msgs/DiagnosticArray of ``(level, name, message, hardware_id, values)``."""
@@ -245,15 +269,177 @@ class BagInfo:
             raise BagError(msg) from err
 
 
+#: the MCAP magic, at the start and the end of a file
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+#: the Footer record (opcode, length 20, summary start, summary offset start, crc) + magic
+_FOOTER_HEAD = b'\x02\x14\x00\x00\x00\x00\x00\x00\x00'
+#: metadata.yaml larger than this is refused before any YAML is read (Jazzy's for a bag
+#: of a thousand topics and files is < 1 MB)
+MAX_METADATA_BYTES = 4 << 20
+#: nesting of metadata.yaml refused beyond this (rosbag2 writes 6 levels)
+MAX_METADATA_DEPTH = 32
+#: an MCAP chunk declaring more uncompressed bytes than this is refused (rosbag2 writes
+#: ≈ 1 MiB chunks): a lying size field cannot make a reader allocate more
+MAX_CHUNK_BYTES = 256 << 20
+
+
+def _partial_recordings(path: Path) -> list[Path]:
+    """Unfinished recordings of ``path`` (a writer's ``.<name>.*.partial/<name>``)."""
+    try:
+        return sorted(p / path.name for p in path.parent.glob(f'.{path.name}.*.partial')
+                      if (p / path.name).is_dir())
+    except OSError:
+        return []
+
+
 def _check_path(path: Path) -> None:
+    """BagError unless ``path`` is a bag whose files may be handed to rosbags.
+
+    Nothing outside the bag is opened: metadata.yaml is read only if small, has no YAML
+    aliases and is shallow; each of its ``relative_file_paths`` must name a regular file
+    in the bag directory (no absolute path, no ``..``, no link leading out of it); each
+    MCAP file must start with the MCAP magic and end with a footer, else it is refused as
+    truncated with the byte offset where its records break and what is readable before
+    it (:func:`scan_mcap`; :func:`recover_bag` writes that into a new bag).
+    """
     if not path.exists():
-        msg = f'{path}: no such bag'
+        partial = _partial_recordings(path)
+        hint = (f' (an unfinished recording of it is in {partial[0]}: `sandwich recover '
+                f'{path}` rebuilds the bag from it)' if partial else '')
+        msg = f'{path}: no such bag{hint}'
         raise BagError(msg)
-    if path.is_dir() and not (path / 'metadata.yaml').is_file():
-        msg = f'{path}: not a rosbag2 directory (no metadata.yaml)'
-        raise BagError(msg)
-    if not path.is_dir() and path.suffix != '.mcap':
+    if path.is_dir():
+        if not (path / 'metadata.yaml').is_file():
+            found = sorted(p.name for p in path.glob('*.mcap'))[:3]
+            hint = (f' (it holds {", ".join(found)}: give the .mcap file itself, or '
+                    f'`sandwich recover {path}` writes a complete bag)' if found else '')
+            msg = f'{path}: not a rosbag2 directory (no metadata.yaml){hint}'
+            raise BagError(msg)
+        for file in _metadata_files(path):
+            _check_storage_file(file, path)
+        return
+    if path.suffix != '.mcap':
         msg = f'{path}: not a rosbag2 directory or .mcap file'
+        raise BagError(msg)
+    _check_storage_file(path, path)
+
+
+def _metadata_yaml(path: Path) -> dict[str, Any]:
+    """``rosbag2_bagfile_information`` of ``path/metadata.yaml``, read defensively."""
+    import yaml  # type: ignore[import-untyped, unused-ignore]
+
+    meta = path / 'metadata.yaml'
+    where = f'{path}: metadata.yaml'
+    try:
+        if not meta.is_file() or meta.stat().st_size > MAX_METADATA_BYTES:
+            msg = f'{where}: larger than {MAX_METADATA_BYTES} bytes or not a regular file'
+            raise BagError(msg)
+        text = meta.read_text(encoding='utf-8')
+    except (OSError, UnicodeDecodeError) as err:
+        if isinstance(err, BagError):
+            raise
+        msg = f'{where}: cannot read: {err}'
+        raise BagError(msg) from err
+    try:
+        loader_cls = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+        depth = 0
+        for event in yaml.parse(text, Loader=loader_cls):   # events only: nothing built
+            if isinstance(event, yaml.AliasEvent):
+                msg = f'{where}: YAML aliases are not allowed in bag metadata (rosbag2 writes none)'
+                raise BagError(msg)
+            if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > MAX_METADATA_DEPTH:
+                    msg = f'{where}: YAML nested deeper than {MAX_METADATA_DEPTH} levels'
+                    raise BagError(msg)
+            elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
+        data = yaml.load(text, Loader=loader_cls)      # a safe loader (C or Python)
+    except yaml.YAMLError as err:
+        msg = f'{where}: not valid YAML: {err}'.replace('\n', ' ')
+        raise BagError(msg) from err
+    info = data.get('rosbag2_bagfile_information') if isinstance(data, dict) else None
+    if not isinstance(info, dict):
+        msg = f'{where}: no rosbag2_bagfile_information mapping'
+        raise BagError(msg)
+    return info
+
+
+def _metadata_files(path: Path) -> list[Path]:
+    """The storage files metadata.yaml names, each checked to be a file inside ``path``."""
+    where = f'{path}: metadata.yaml'
+    info = _metadata_yaml(path)
+    rel = info.get('relative_file_paths')
+    if not isinstance(rel, list) or not all(isinstance(r, str) for r in rel):
+        msg = f'{where}: relative_file_paths: expected a list of file names'
+        raise BagError(msg)
+    mode = str(info.get('compression_mode') or '').lower()
+    if mode == 'file':
+        msg = (f'{where}: compression_mode file (whole files zstd-compressed) is not read '
+               f'here: decompress the bag first (ros2 bag convert, or zstd -d on each file)')
+        raise BagError(msg)
+    root = path.resolve()
+    files = []
+    for r in rel:
+        pure = PurePosixPath(r)
+        if not r or pure.is_absolute() or '..' in pure.parts or '\\' in r or '\x00' in r:
+            msg = (f'{where}: relative_file_paths: {r!r} is not a file name inside the bag '
+                   f'directory (absolute and ../ paths are refused)')
+            raise BagError(msg)
+        file = path / pure.name          # what rosbags opens (pre-v4 paths began bagname/)
+        try:
+            real = file.resolve()
+            st = file.stat()
+        except OSError:
+            msg = f'{path}: {file.name}: missing (named in metadata.yaml)'
+            raise BagError(msg) from None
+        if real.parent != root:
+            msg = f'{path}: {file.name}: leads out of the bag directory (to {real}); not opened'
+            raise BagError(msg)
+        if not stat.S_ISREG(st.st_mode):
+            msg = f'{path}: {file.name}: not a regular file; not opened'
+            raise BagError(msg)
+        files.append(file)
+    return files
+
+
+def _file_name(file: Path, bag: Path) -> str:
+    """How an error names a file of a bag: ``BAG: NAME`` (or the file given itself)."""
+    return str(file) if file == bag or file.parent != bag else f'{bag}: {file.name}'
+
+
+def _check_storage_file(file: Path, bag: Path) -> None:
+    """BagError unless ``file`` (MCAP) starts with the magic and ends with a footer."""
+    if file.suffix != '.mcap':
+        return                                    # sqlite3: rosbags' own checks
+    where = _file_name(file, bag)
+    try:
+        st = file.stat()
+        if not stat.S_ISREG(st.st_mode):
+            msg = f'{where}: not a regular file; not opened'
+            raise BagError(msg)
+        with file.open('rb') as f:
+            head = f.read(8)
+            tail = b''
+            if st.st_size >= 8 + 37:
+                f.seek(st.st_size - 37)
+                tail = f.read(37)
+    except OSError as err:
+        if isinstance(err, BagError):
+            raise
+        msg = f'{where}: cannot read: {err.strerror or err}'
+        raise BagError(msg) from err
+    if st.st_size == 0:
+        msg = f'{where}: empty file (0 bytes), not an MCAP file'
+        raise BagError(msg)
+    if head != MCAP_MAGIC[:len(head)] or len(head) < 8:
+        what = 'cut short inside the MCAP magic' if head == MCAP_MAGIC[:len(head)] else \
+            'does not start with the MCAP magic'
+        msg = f'{where}: not an MCAP file ({st.st_size} bytes; {what})'
+        raise BagError(msg)
+    if tail[:9] != _FOOTER_HEAD or tail[-8:] != MCAP_MAGIC:
+        scan = scan_mcap(file)
+        msg = scan.refusal(bag)
         raise BagError(msg)
 
 
@@ -272,7 +458,11 @@ _READ_ERRORS: tuple[type[BaseException], ...] = (
 def _reader_errors() -> tuple[type[BaseException], ...]:
     from rosbags.rosbag2 import ReaderError
 
-    return (ReaderError, *_READ_ERRORS)
+    extra: list[type[BaseException]] = []
+    with contextlib.suppress(ImportError):    # what rosbags' zstd raises on a damaged chunk
+        from backports.zstd import ZstdError
+        extra.append(ZstdError)
+    return (ReaderError, zlib.error, *extra, *_READ_ERRORS)
 
 
 def bag_info(path: str | Path) -> BagInfo:
@@ -295,21 +485,32 @@ def bag_info(path: str | Path) -> BagInfo:
 
 def iter_raw(path: str | Path, wanted: Iterable[str] | None = None
              ) -> Iterator[tuple[str, str, int, bytes]]:
-    """``(topic, msgtype, log_time_ns, cdr bytes)`` in log-time order; errors are BagError."""
+    """``(topic, msgtype, log_time_ns, cdr bytes)`` in log-time order; errors are BagError,
+    also (after the last message) if a topic gave other than the count its index lists."""
     path = Path(path)
     _check_path(path)
     from rosbags.rosbag2 import Reader
 
     names = None if wanted is None else set(wanted)
+    seen: Counter[str] = Counter()
+    listed: dict[str, int] = {}
     try:
         with Reader(path) as reader:
             conns = [c for c in reader.connections if names is None or c.topic in names]
             if not conns:
                 return
+            listed = {c.topic: reader.topics[c.topic].msgcount for c in conns}
             for conn, log_ns, data in reader.messages(connections=conns):
+                seen[conn.topic] += 1
                 yield conn.topic, conn.msgtype, int(log_ns), bytes(data)
     except _reader_errors() as err:
         raise _open_error(path, err) from err
+    # a damaged chunk whose records no longer tile it reads short: never silently
+    short = [f'{seen[t]} of the {n} listed on {t}' for t, n in sorted(listed.items())
+             if n and seen[t] != n]
+    if short:
+        msg = f'{path}: messages read: {", ".join(short)}: the bag is damaged'
+        raise BagError(msg)
 
 
 @dataclass(frozen=True)
@@ -518,7 +719,14 @@ class JointStream:
                           logs[ok].astype(np.int64, copy=False))
 
     def finish(self) -> JointStats:
-        """The counts; BagError if no message was a usable sample."""
+        """The counts; BagError if no message was a usable sample, or if fewer or more
+        messages were read than the bag's index lists (a damaged chunk whose records no
+        longer tile it: never a silently shorter reading)."""
+        listed = self.info.topics[self.topic].count if self.topic in self.info.topics else 0
+        if listed and self.stats.messages != listed:
+            msg = (f'{self.path}: {self.stats.messages} messages on {self.topic} could be read, '
+                   f'its index lists {listed}: the bag is damaged')
+            raise BagError(msg)
         if not self.stats.samples:
             path, name, total, malformed = self.path, self.topic, self.stats.messages, self.malformed
             if total == 0:
@@ -571,11 +779,16 @@ def _decompress(data: bytes, compression: str, size: int) -> bytes:
                 from compression import zstd  # type: ignore[import-not-found]
             else:
                 from backports import zstd  # type: ignore[import-not-found,no-redef]
-            return bytes(zstd.decompress(data))
+            d = zstd.ZstdDecompressor()          # bounded: a lying size cannot blow up
+            out = bytes(d.decompress(data, max_length=size))
+            if not d.eof or d.unused_data:
+                msg = f'the data does not decompress to {size} bytes'
+                raise ValueError(msg)
+            return out
         return bytes(zstandard.ZstdDecompressor().decompress(data, max_output_size=size))
     if compression == 'lz4':
-        from lz4.frame import decompress  # type: ignore[import-untyped]
-        return bytes(decompress(data))
+        from lz4.frame import LZ4FrameDecompressor  # type: ignore[import-untyped]
+        return bytes(LZ4FrameDecompressor().decompress(data, max_length=size))
     raise _FastReadUnsupported(compression)
 
 
@@ -657,7 +870,7 @@ def _mcap_payloads(path: Path, topic: str
                     yield _chunk_payloads(f, chunk, ids)
     except _FastReadUnsupported:
         raise
-    except (*_reader_errors(), zlib.error) as err:
+    except _reader_errors() as err:               # zlib.error among them
         raise _FastReadUnsupported(str(err)) from err
     finally:
         with contextlib.suppress(Exception):
@@ -754,6 +967,337 @@ def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
     return raw, off + cdr.MESSAGE_HEADER, rlen - 22, logs
 
 
+# --------------------------------------------------------------------------- damaged MCAP files
+
+_OP_NAMES = {0x01: 'header', 0x02: 'footer', 0x03: 'schema', 0x04: 'channel', 0x05: 'message',
+             0x06: 'chunk', 0x07: 'message index', 0x08: 'chunk index', 0x09: 'attachment',
+             0x0A: 'attachment index', 0x0B: 'statistics', 0x0C: 'metadata',
+             0x0D: 'metadata index', 0x0E: 'summary offset', 0x0F: 'data end'}
+
+
+@dataclass(frozen=True)
+class McapScan:
+    """What :func:`scan_mcap` found reading an MCAP file's records from the start."""
+
+    path: Path
+    size: int               #: bytes in the file
+    complete: bool          #: the records reach a footer and the end magic
+    chunks: int             #: chunks read whole (decompressed, sizes and checksums right)
+    messages: int           #: messages in them and outside chunks
+    good_end: int           #: the byte after the last record read whole
+    problem: str | None     #: why the reading stopped before the footer (None: complete)
+
+    def refusal(self, bag: Path) -> str:
+        """The one-line error for a file that is not complete (see :func:`_check_path`)."""
+        recover = f'sandwich recover {bag}'
+        return (f'{_file_name(self.path, bag)}: incomplete MCAP file (no valid footer), not read: '
+                f'{self.problem}; readable before byte {self.good_end} of {self.size}: '
+                f'{self.chunks} complete chunks, {self.messages} messages '
+                f'(`{recover}` writes them into a new bag)')
+
+
+class _Stop(Exception):
+    # the end of a scan, not an error
+    """Where and why :func:`scan_mcap` stops."""
+
+
+#: bytes read and decompressed at a time when a chunk is walked record by record
+_PIECE = 1 << 16
+
+
+def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[tuple[int, bytes]]]:
+    """Walk the Chunk record of ``length`` bytes at file offset ``at`` (``f`` positioned
+    after its 9-byte head), decompressing a piece at a time: its message count and, with
+    ``keep``, its inner records ``(opcode, body)``.  :class:`_Stop` unless it decompresses
+    to exactly its declared size (and CRC, if any) and its records tile it.  Memory is a
+    piece and one record (plus the records kept)."""
+    if length < 40:
+        raise _Stop(f'the chunk record at byte {at} is too short ({length} bytes)')
+    head = f.read(32)
+    _start, _end, usize, crc, clen = struct.unpack('<QQQII', head)
+    if 32 + clen + 8 > length:
+        raise _Stop(f'the chunk record at byte {at} is damaged (compression name)')
+    compression = f.read(clen).decode('utf-8', 'replace')
+    (csize,) = struct.unpack('<Q', f.read(8))
+    if 40 + clen + csize != length:
+        raise _Stop(f'the chunk record at byte {at} is damaged (compressed size)')
+    if usize > MAX_CHUNK_BYTES:
+        raise _Stop(f'the chunk at byte {at} declares {usize} uncompressed bytes, more '
+                    f'than {MAX_CHUNK_BYTES}')
+    if compression == 'zstd':
+        try:
+            from backports.zstd import ZstdDecompressor
+        except ImportError:  # pragma: no cover - Python ≥ 3.14
+            from compression.zstd import ZstdDecompressor  # type: ignore[import-not-found,no-redef]
+        dec: Any = ZstdDecompressor()
+    elif compression == 'lz4':
+        from lz4.frame import LZ4FrameDecompressor
+        dec = LZ4FrameDecompressor()
+    elif compression == '':
+        dec = None
+    else:
+        raise _Stop(f'the chunk at byte {at} has an unknown compression {compression!r}')
+    left = csize
+    produced = 0
+    check = 0
+    buf = b''                       # decompressed bytes not yet walked
+    messages = 0
+    kept: list[tuple[int, bytes]] = []
+
+    def pieces() -> Iterator[bytes]:
+        nonlocal left
+        while left:
+            data = f.read(min(left, _PIECE))
+            if not data:
+                raise _Stop(f'the chunk at byte {at} is cut short')
+            left -= len(data)
+            if dec is None:
+                yield data
+                continue
+            try:
+                out = dec.decompress(data, max_length=_PIECE)
+                yield out
+                while not dec.needs_input and not dec.eof:
+                    yield dec.decompress(b'', max_length=_PIECE)
+            except _Stop:
+                raise
+            except Exception as err:       # whatever the decompressor raises
+                raise _Stop(f'the chunk at byte {at} does not decompress ({compression}: '
+                            f'{str(err) or type(err).__name__})') from err
+        if dec is not None and (not dec.eof or dec.unused_data):
+            raise _Stop(f'the chunk at byte {at} does not decompress to one whole frame')
+
+    for out in pieces():
+        produced += len(out)
+        if produced > usize:
+            raise _Stop(f'the chunk at byte {at} decompresses to more than the {usize} bytes '
+                        f'it declares')
+        if crc:
+            check = zlib.crc32(out, check)
+        buf += out
+        pos = 0
+        while len(buf) - pos >= 9:
+            op, rlen = struct.unpack_from('<BQ', buf, pos)
+            if op in (0x01, 0x02, 0x06) or rlen > usize:
+                raise _Stop(f'the records in the chunk at byte {at} are damaged')
+            if len(buf) - pos < 9 + rlen:
+                break
+            messages += op == 0x05
+            if keep and op in (0x03, 0x04, 0x05):
+                kept.append((op, buf[pos + 9:pos + 9 + rlen]))
+            pos += 9 + rlen
+        buf = buf[pos:]
+    if produced != usize:
+        raise _Stop(f'the chunk at byte {at} decompresses to {produced} bytes, not the '
+                    f'{usize} it declares')
+    if buf:
+        raise _Stop(f'the records in the chunk at byte {at} are damaged')
+    if crc and check != crc:
+        raise _Stop(f'the chunk at byte {at} fails its CRC-32 check')
+    return messages, kept
+
+
+def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = None) -> McapScan:
+    """Read an MCAP file's records in order from the start, without its index or summary.
+
+    Reading stops at the footer, or at the first record that is cut short or damaged (a
+    chunk that does not decompress to its declared size, fails its CRC or whose inner
+    records do not tile it): what lies before it counts.  ``visit(opcode, body)`` is
+    called for every Schema (0x03), Channel (0x04) and Message (0x05) record read, those
+    of a chunk only once the whole chunk has been read.  Memory is a 64 KiB piece and one
+    record (with ``visit``, also one chunk's records; a chunk declares at most
+    :data:`MAX_CHUNK_BYTES`).
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    chunks = messages = 0
+    good = 0
+    problem: str | None = None
+    complete = False
+    with path.open('rb') as f:
+        try:
+            if f.read(8) != MCAP_MAGIC:
+                raise _Stop('it does not start with the MCAP magic')
+            good = 8
+            while True:
+                at = good
+                head = f.read(9)
+                if not head:
+                    raise _Stop(f'the file ends at byte {at} without a footer')
+                if len(head) < 9:
+                    raise _Stop(f'a record header at byte {at} is cut short')
+                op, length = struct.unpack('<BQ', head)
+                name = _OP_NAMES.get(op, f'opcode 0x{op:02x}')
+                if length > size - at - 9:
+                    raise _Stop(f'the {name} record at byte {at} ({length} bytes) is cut short '
+                                f'by the end of the file at byte {size}')
+                if op == 0x02:
+                    rest = f.read(length + 8)
+                    if length != 20 or rest[-8:] != MCAP_MAGIC or at + 9 + 28 != size:
+                        raise _Stop(f'the footer at byte {at} is damaged')
+                    good, complete = size, True
+                    break
+                if op not in (0x03, 0x04, 0x05, 0x06):
+                    f.seek(length, 1)             # indexes, summary, attachments: not needed
+                    good = at + 9 + length
+                    continue
+                if op == 0x06:
+                    n, inner = _chunk_records(f, at, length, visit is not None)
+                    messages += n
+                    for iop, ibody in inner:
+                        visit(iop, ibody)           # type: ignore[misc]
+                    chunks += 1
+                    good = at + 9 + length
+                    continue
+                body = f.read(length)           # a schema, channel or message outside chunks
+                messages += op == 0x05
+                if visit is not None:
+                    visit(op, body)
+                good = at + 9 + length
+        except _Stop as stop:
+            problem = str(stop)
+    return McapScan(path, size, complete, chunks, messages, good, problem)
+
+
+#: custom_data key of a recovered bag: what was read and where reading stopped
+META_RECOVERED = 'sandwich_estimator.recovered'
+
+
+@dataclass(frozen=True)
+class RecoverSummary:
+    """What :func:`recover_bag` read and wrote."""
+
+    path: Path                      #: the bag written
+    scans: list[McapScan]           #: one per MCAP file read
+    counts: dict[str, int]          #: topic → messages written
+    skipped: dict[str, int]         #: reason → messages not written
+    first_ns: int                   #: smallest log time written (0: none)
+    last_ns: int                    #: largest log time written
+
+    @property
+    def messages(self) -> int:
+        return sum(self.counts.values())
+
+
+def recover_sources(src: str | Path) -> tuple[list[Path], dict[str, str], Path]:
+    """The MCAP files to recover from ``src``, its custom_data and the default output.
+
+    ``src`` is a ``.mcap`` file (output ``<stem>_recovered`` beside it); a bag directory,
+    with or without metadata.yaml (its files; output ``<src>_recovered``); or the output
+    path of a recording that never finished (a writer killed before closing leaves
+    ``.<name>.*.partial/<name>`` beside it, without metadata.yaml: output ``src`` itself).
+    """
+    src = Path(src)
+    if src.is_file():
+        if src.suffix != '.mcap':
+            msg = f'{src}: not an .mcap file or bag directory'
+            raise BagError(msg)
+        return [src], {}, src.with_name(f'{src.stem}_recovered')
+    if src.is_dir():
+        custom: dict[str, str] = {}
+        if (src / 'metadata.yaml').is_file():
+            info = _metadata_yaml(src)
+            files = _metadata_files(src)
+            raw = info.get('custom_data')
+            if isinstance(raw, dict):
+                custom = {str(k): str(v) for k, v in raw.items()}
+        else:
+            files = sorted(p for p in src.glob('*.mcap') if p.is_file() and not p.is_symlink())
+            subs = [d for d in src.iterdir() if d.is_dir() and not d.is_symlink()]
+            if not files and len(subs) == 1:      # a writer's .<name>.*.partial directory
+                files = sorted(p for p in subs[0].glob('*.mcap')
+                               if p.is_file() and not p.is_symlink())
+        if not files:
+            msg = f'{src}: no .mcap file to recover'
+            raise BagError(msg)
+        return files, custom, src.with_name(f'{src.name}_recovered')
+    partial = _partial_recordings(src)
+    if not partial:
+        msg = f'{src}: no such bag, .mcap file or unfinished recording of it'
+        raise BagError(msg)
+    if len(partial) > 1:
+        msg = (f'{src}: several unfinished recordings of it ({", ".join(map(str, partial))}); '
+               f'give one of them')
+        raise BagError(msg)
+    files = sorted(p for p in partial[0].glob('*.mcap') if p.is_file() and not p.is_symlink())
+    if not files:
+        msg = f'{partial[0]}: no .mcap file to recover'
+        raise BagError(msg)
+    return files, {}, src
+
+
+def recover_bag(src: str | Path, out: str | Path | None = None, *, overwrite: bool = False,
+                custom_data: Mapping[str, str] | None = None) -> RecoverSummary:
+    """Rewrite the readable records of a truncated or unfinished bag into a complete one.
+
+    Each MCAP file of ``src`` (see :func:`recover_sources`) is read by :func:`scan_mcap`
+    from the start up to the first record cut short or damaged; every message before it
+    (whole chunks only) goes, in file order with its log time, into a new bag ``out``
+    (default: see there) written by :class:`BagWriter` (atomically: nothing on error), with
+    the source's custom_data (plus ``custom_data`` and :data:`META_RECOVERED`).  Messages
+    of a channel whose schema is not ROS 2 ``.msg``/``.idl``, not CDR, or unknown to the
+    Jazzy typestore are counted in ``skipped``.  BagError if no message is readable.
+    """
+    files, custom, default_out = recover_sources(src)
+    out = Path(out) if out is not None else default_out
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str] | None] = {}   # id → (topic, type), None: skipped
+    skipped: Counter[str] = Counter()
+    scans: list[McapScan] = []
+    span = [0, 0]
+    custom = {**custom, **(custom_data or {})}
+    custom.setdefault(META_KIND, 'recording')
+    custom[META_RECOVERED] = ', '.join(str(f) for f in files)
+    with BagWriter(out, overwrite=overwrite, custom_data=custom) as bag:
+        for file in files:
+            schemas.clear()
+            channels.clear()
+
+            def visit(op: int, body: bytes) -> None:
+                if op == 0x03:
+                    sid, n = struct.unpack_from('<HI', body, 0)
+                    name = body[6:6 + n].decode('utf-8', 'replace')
+                    (m,) = struct.unpack_from('<I', body, 6 + n)
+                    enc = body[10 + n:10 + n + m].decode('utf-8', 'replace')
+                    schemas[sid] = name if enc in ('ros2msg', 'ros2idl') else ''
+                elif op == 0x04:
+                    cid, sid, n = struct.unpack_from('<HHI', body, 0)
+                    topic = body[8:8 + n].decode('utf-8', 'replace')
+                    (m,) = struct.unpack_from('<I', body, 8 + n)
+                    enc = body[12 + n:12 + n + m].decode('utf-8', 'replace')
+                    msgtype = schemas.get(sid, '')
+                    channels[cid] = (topic, msgtype) if msgtype and enc == 'cdr' else None
+                    if channels[cid] is not None:
+                        try:
+                            bag.add_topic(topic, msgtype)
+                        except Exception:  # noqa: BLE001 - a type rosbags cannot describe
+                            channels[cid] = None
+                elif op == 0x05:
+                    cid, _seq, log_ns, _pub = struct.unpack_from('<HIQQ', body, 0)
+                    ch = channels.get(cid)
+                    if ch is None:
+                        skipped['unknown channel or type' if cid not in channels
+                                else 'channel not ROS 2 CDR or type unknown'] += 1
+                        return
+                    bag.write(ch[0], log_ns, body[22:])
+                    span[0] = log_ns if not span[0] else min(span[0], log_ns)
+                    span[1] = max(span[1], log_ns)
+
+            try:
+                scans.append(scan_mcap(file, visit))
+            except (OSError, struct.error) as err:
+                if isinstance(err, BagError):
+                    raise
+                msg = f'{file}: cannot read: {err}'
+                raise BagError(msg) from err
+        counts = {t: c for t, c in bag.counts.items() if c}
+        if not counts:
+            why = '; '.join(f'{s.path}: {s.problem or "complete"}' for s in scans)
+            msg = f'{src}: no message is readable ({why})'
+            raise BagError(msg)
+    return RecoverSummary(out, scans, counts, dict(skipped), span[0], span[1])
+
+
 def _attach(log_ns: np.ndarray, ref_log: np.ndarray) -> np.ndarray:
     """Index into ``ref_log`` (sorted) of the nearest log time, for each of ``log_ns``."""
     if ref_log.size == 0:
@@ -766,13 +1310,23 @@ def _attach(log_ns: np.ndarray, ref_log: np.ndarray) -> np.ndarray:
 
 
 def _decode_all(path: Path, wanted: Iterable[str]) -> dict[str, list[tuple[int, Any]]]:
-    """Deserialised messages per topic, ``(log_ns, msg)``; undecodable ones skipped."""
+    """Deserialised messages per topic, ``(log_ns, msg)``; BagError naming the topic, the
+    count and the first log time if any message does not decode (a damaged bag: the
+    figures made of it would silently lack samples)."""
     out: dict[str, list[tuple[int, Any]]] = {t: [] for t in wanted}
+    bad: Counter[str] = Counter()
+    first_bad: dict[str, int] = {}
     for name, msgtype, log_ns, data in iter_raw(path, out):
         try:
             out[name].append((log_ns, deserialize(data, msgtype)))
-        except Exception:  # noqa: BLE001, S112 - a damaged message is skipped
-            continue
+        except Exception:  # noqa: BLE001 - whatever a damaged payload makes the decoder raise
+            bad[name] += 1
+            first_bad.setdefault(name, log_ns)
+    if bad:
+        what = ', '.join(f'{n} of {n + len(out[t])} on {t} (the first at log time '
+                         f'{first_bad[t]} ns)' for t, n in sorted(bad.items()))
+        msg = f'{path}: messages that do not decode: {what}; the bag is damaged'
+        raise BagError(msg)
     return out
 
 
@@ -854,6 +1408,12 @@ class EstimateSeries:
     innovation: np.ndarray | None      #: (N,) ν_k
     innovation_var: np.ndarray | None  #: (N,) S_k
     filter: str | None = None          #: the filter, from the bag's metadata
+    #: (N, 3) p(up), p(memory), p(down) of ``~/zone_probabilities`` (imm, pf; NaN rows where
+    #: missing), else None
+    zone_probabilities: np.ndarray | None = None
+    #: for the smoothed estimates ``/<ns>/smoothed/…`` of ``sandwich estimate --smooth``:
+    #: ``ns``, the namespace of the online filter they smooth; else None
+    smoothed_from: str | None = None
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
@@ -887,7 +1447,7 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
         filters = {}
     wanted = [f'/{ns}/{t}' for ns in spaces for t in (
         topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH,
-        EST_INNOVATION) if covariance or t != topics.EST_COVARIANCE]
+        EST_INNOVATION, topics.EST_ZONE_PROBABILITIES) if covariance or t != topics.EST_COVARIANCE]
     data = _decode_all(path, [w for w in wanted if w in info.topics])
     out: dict[str, EstimateSeries] = {}
     for ns in spaces:
@@ -903,7 +1463,7 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
         ref_log = np.array([log for log, _ in states], dtype=np.int64)
         x = np.array([np.asarray(m.position, dtype=float) for _, m in states]).reshape(-1, n)
         N = len(states)
-        P = zone = v = nu = S = None
+        P = zone = v = nu = S = probs = None
         if get(topics.EST_COVARIANCE):
             P = np.full((N, n, n), math.nan)
             good = sorted(((log, m) for log, m in get(topics.EST_COVARIANCE)
@@ -927,12 +1487,25 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
                 k = pos.get(stamp_ns_of(m))
                 if k is not None and len(m.position) >= 2:
                     nu[k], S[k] = float(m.position[0]), float(m.position[1])
+        if get(topics.EST_ZONE_PROBABILITIES):
+            probs = np.full((N, 3), math.nan)
+            good = sorted(((log, m) for log, m in get(topics.EST_ZONE_PROBABILITIES)
+                           if len(m.data) >= int(m.layout.data_offset) + 3), key=lambda r: r[0])
+            if good:
+                idx = _placement(np.array([log for log, _ in good], dtype=np.int64), ref_log)
+                for i, (_, m) in zip(idx, good):
+                    off = int(m.layout.data_offset)
+                    probs[i] = np.asarray(m.data[off:off + 3], dtype=float)
         order = np.argsort(stamps, kind='stable')
+        parent = ns[:-len(topics.EST_SMOOTHED) - 1] if ns.endswith('/' + topics.EST_SMOOTHED) else None
+        source = parent if parent in spaces else None
 
         def take(a: np.ndarray | None, _o: np.ndarray = order) -> np.ndarray | None:
             return None if a is None else a[_o]
         out[ns] = EstimateSeries(ns, stamps[order], names, x[order], take(P), take(zone),
-                                 take(v), take(nu), take(S), filters.get(ns))
+                                 take(v), take(nu), take(S),
+                                 filters.get(source if source is not None else ns),
+                                 take(probs), source)
     return out
 
 
@@ -1529,14 +2102,35 @@ def estimate_bag(
     bulk: bool = True,
     parallel: bool | None = None,
     info: BagInfo | None = None,
+    smooth: bool = False,
+    nis_gate: float | None = None,
+    gate_limit: int = 50,
+    psd_every: int = 16,
+    backward_restart: float = 1.0,
 ) -> EstimateSummary:
     """Run the estimators over a bag's joint_states and write an estimate bag.
 
-    Each sample goes to :meth:`EstimationPipeline.process` ``(stamp, u, velocity)``, the
+    Each sample goes to :meth:`EstimationPipeline.feed` ``(stamp, u, velocity)``, the
     call the live node makes; every returned estimate is written, stamped (header and log
     time) with its input's stamp, under ``/<ns>/state``, ``covariance``, ``zone``,
-    ``backlash_output`` and ``innovation``; ``/diagnostics`` every ``diagnostics_period``
-    seconds of bag time and after the last sample.
+    ``backlash_output`` and ``innovation``, and for a filter with zone probabilities (imm,
+    pf) ``zone_probabilities``, the estimator's after the sample as the live node
+    publishes them; ``/diagnostics`` every ``diagnostics_period`` seconds of bag time and
+    after the last sample.  ``nis_gate``, ``gate_limit``, ``psd_every``,
+    ``backward_restart``: the
+    :class:`pipeline.PipelineConfig` fields of the same names (the node's parameters).
+
+    ``smooth``: also the fixed-interval RTS smoothed estimates of every filter (each must
+    be one of :data:`smoother.SMOOTHABLE`), beside the online ones under
+    ``/<ns>/smoothed/state``, ``…/covariance``, ``…/backlash_output``, one per online
+    estimate with its stamp.  The smoother runs over the very steps the pipeline took —
+    the predict-only steps of gaps and rejected samples included, each re-initialisation
+    ending one smoothing interval — (:class:`smoother.Trace`), so every sample goes
+    through :meth:`EstimationPipeline.process` (the same numbers, no whole-sequence
+    runs), in this process, and the output is written once the bag is read: memory grows
+    with the bag (the smoother's record, :mod:`.smoother`, and the online estimates held
+    until then; measured: ≈ 1 kB per sample for the xaxis mkf, a peak of 240 MB for a 1 h
+    bag at 50 Hz against 70 MB without, ≈ 1.9 kB per sample for its imm).
 
     ``bulk`` (default): the same, a block at a time with memory that does not grow with
     the bag — the input's CDR read by :class:`JointStream`, the samples through
@@ -1555,6 +2149,14 @@ def estimate_bag(
     if len(set(filters)) != len(filters):
         msg = f'filter: given more than once ({", ".join(filters)})'
         raise BagError(msg)
+    if smooth:
+        from .smoother import SMOOTHABLE
+
+        rough = [f for f in filters if f not in SMOOTHABLE]
+        if rough:
+            msg = (f'smooth: {", ".join(rough)} has no smoother (filters with one: '
+                   f'{", ".join(SMOOTHABLE)})')
+            raise ConfigError(msg)
     cfg = filter_config or FilterConfig()
     spaces = namespaces_for(filters)
     custom = {
@@ -1565,11 +2167,13 @@ def estimate_bag(
         META_SOURCE: Path(source).name,
     }
     pconf = {ns: PipelineConfig(filter=f, filter_config=cfg, gap_factor=gap_factor,
-                                max_fill=max_fill) for ns, f in spaces.items()}
+                                max_fill=max_fill, nis_gate=nis_gate, gate_limit=gate_limit,
+                                psd_every=psd_every, backward_restart=backward_restart)
+             for ns, f in spaces.items()}
     diag_every = max(1, round(diagnostics_period / model.sample_time)) if diagnostics_period > 0 else 0
     if not bulk:
         return _estimate_per_message(source, out, model, spaces, pconf, custom, joint, topic,
-                                     overwrite, diag_every, progress)
+                                     overwrite, diag_every, progress, smooth)
     source = Path(source)
     check_output(Path(out), overwrite)    # before any work (BagWriter checks again)
     if info is None or Path(info.path) != source:
@@ -1581,27 +2185,46 @@ def estimate_bag(
     for fast_read in (True, False):
         try:
             return _estimate_bulk(source, Path(out), info, name, model, spaces, pconf, custom,
-                                  joint, overwrite, diag_every, progress, fast_read, parallel)
+                                  joint, overwrite, diag_every, progress, fast_read,
+                                  parallel and not smooth, smooth)
         except _FastReadUnsupported:      # the bag is read again through rosbags
             continue
     msg = f'{source}: cannot read bag'    # pragma: no cover - the rosbags pass never signals
     raise BagError(msg)
 
 
-def _estimate_topics(ns: str) -> dict[str, str]:
-    return {t: topics.estimator_topic(ns, t) for t in (
-        topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH,
-        EST_INNOVATION)}
+#: an estimate bag's topics per namespace, relative to it, with their types, in the order of
+#: each sample's records: the online ones, ``zone_probabilities`` (imm, pf), the smoothed ones
+_SMOOTHED_STATE = f'{topics.EST_SMOOTHED}/{topics.EST_STATE}'
+_SMOOTHED_COVARIANCE = f'{topics.EST_SMOOTHED}/{topics.EST_COVARIANCE}'
+_SMOOTHED_BACKLASH = f'{topics.EST_SMOOTHED}/{topics.EST_BACKLASH}'
+_ESTIMATE_TYPES = {
+    topics.EST_STATE: JOINT_STATE, topics.EST_COVARIANCE: FLOAT64_ARRAY, topics.EST_ZONE: UINT8,
+    topics.EST_BACKLASH: FLOAT64, EST_INNOVATION: JOINT_STATE,
+    topics.EST_ZONE_PROBABILITIES: FLOAT64_ARRAY,
+    _SMOOTHED_STATE: JOINT_STATE, _SMOOTHED_COVARIANCE: FLOAT64_ARRAY, _SMOOTHED_BACKLASH: FLOAT64,
+}
 
 
-def _add_estimate_topics(bag: BagWriter, spaces: Mapping[str, str], diag: bool) -> None:
+def _estimate_topics(ns: str, *, probabilities: bool = False, smoothed: bool = False
+                     ) -> dict[str, str]:
+    """Relative name → absolute topic of namespace ``ns``, in the order of the records."""
+    names = [topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH,
+             EST_INNOVATION]
+    if probabilities:
+        names.append(topics.EST_ZONE_PROBABILITIES)
+    if smoothed:
+        names += [_SMOOTHED_STATE, _SMOOTHED_COVARIANCE, _SMOOTHED_BACKLASH]
+    return {t: topics.estimator_topic(ns, t) for t in names}
+
+
+def _add_estimate_topics(bag: BagWriter, spaces: Mapping[str, str], diag: bool, *,
+                         probabilities: Collection[str] = (), smoothed: Collection[str] = ()
+                         ) -> None:
     for ns in spaces:
-        t = _estimate_topics(ns)
-        bag.add_topic(t[topics.EST_STATE], JOINT_STATE)
-        bag.add_topic(t[topics.EST_COVARIANCE], FLOAT64_ARRAY)
-        bag.add_topic(t[topics.EST_ZONE], UINT8)
-        bag.add_topic(t[topics.EST_BACKLASH], FLOAT64)
-        bag.add_topic(t[EST_INNOVATION], JOINT_STATE)
+        for rel, name in _estimate_topics(ns, probabilities=ns in probabilities,
+                                          smoothed=ns in smoothed).items():
+            bag.add_topic(name, _ESTIMATE_TYPES[rel])
     if diag:
         bag.add_topic(topics.DIAGNOSTICS, DIAGNOSTIC_ARRAY)
 
@@ -1617,11 +2240,13 @@ def _check_template(tpl: cdr.PayloadTemplate, fill: Callable[[np.ndarray, Any], 
 
 
 class _EstimateRows:
-    """The five records per sample of every namespace as one row (:class:`cdr.RecordRows`),
-    each payload a template of the per-message serialisers, filled from a
-    :class:`pipeline.Batch` per namespace."""
+    """The records per sample of every namespace (:func:`_estimate_topics`) as one row
+    (:class:`cdr.RecordRows`), each payload a template of the per-message serialisers,
+    filled from a :class:`pipeline.Batch` per namespace (and the smoothed estimates of the
+    namespaces in ``smoothed``)."""
 
-    def __init__(self, model: SandwichModel, spaces: Sequence[str]) -> None:
+    def __init__(self, model: SandwichModel, spaces: Sequence[str], *,
+                 probabilities: Collection[str] = (), smoothed: Collection[str] = ()) -> None:
         n = model.n
         names = model.state_names
         rng = np.random.default_rng(12345)
@@ -1632,6 +2257,8 @@ class _EstimateRows:
         cov = cdr.PayloadTemplate(cov0, {'data': (len(cov0) - 8 * n * n, '<f8', n * n)})
         zone = cdr.PayloadTemplate(uint8(0), {'data': (4, 'u1', 1)})
         back = cdr.PayloadTemplate(float64(0.0), {'data': (4, '<f8', 1)})
+        prob0 = zone_probabilities_array(np.zeros(3))
+        prob = cdr.PayloadTemplate(prob0, {'data': (len(prob0) - 24, '<f8', 3)})
         # each template against its serialiser (values that fill every byte)
         x, P = rng.normal(size=n), rng.normal(size=(n, n))
 
@@ -1658,40 +2285,60 @@ class _EstimateRows:
         _check_template(cov, fill_data(cov, '<f8'), covariance_array, P)
         _check_template(zone, fill_data(zone, 'u1'), uint8, 3)
         _check_template(back, fill_data(back, '<f8'), float64, -0.125)
+        _check_template(prob, fill_data(prob, '<f8'), zone_probabilities_array, [0.25, 0.5, 0.25])
         self.spaces = list(spaces)
-        self.parts = [state, cov, zone, back, inn]
+        templates = {topics.EST_STATE: state, topics.EST_COVARIANCE: cov, topics.EST_ZONE: zone,
+                     topics.EST_BACKLASH: back, EST_INNOVATION: inn,
+                     topics.EST_ZONE_PROBABILITIES: prob, _SMOOTHED_STATE: state,
+                     _SMOOTHED_COVARIANCE: cov, _SMOOTHED_BACKLASH: back}
+        #: (namespace, relative name, absolute topic, template) per record of a row
+        self.columns = [(ns, rel, name, templates[rel]) for ns in self.spaces
+                        for rel, name in _estimate_topics(ns, probabilities=ns in probabilities,
+                                                          smoothed=ns in smoothed).items()]
         self.n = n
 
     def layout(self, bag: BagWriter) -> tuple[cdr.RecordRows, list[str]]:
-        parts: list[tuple[int, cdr.PayloadTemplate]] = []
-        names: list[str] = []
-        for ns in self.spaces:
-            t = _estimate_topics(ns)
-            for topic_, tpl in zip((t[topics.EST_STATE], t[topics.EST_COVARIANCE],
-                                    t[topics.EST_ZONE], t[topics.EST_BACKLASH],
-                                    t[EST_INNOVATION]), self.parts):
-                parts.append((bag._conns[topic_].id, tpl))
-                names.append(topic_)
-        return cdr.RecordRows(parts), names
+        parts = [(bag._conns[name].id, tpl) for _, _, name, tpl in self.columns]
+        return cdr.RecordRows(parts), [name for _, _, name, _ in self.columns]
 
-    def fill(self, layout: cdr.RecordRows, batches: Sequence[Batch]) -> np.ndarray:
-        """The rows of records for the estimates of one block (same samples in every batch)."""
+    def fill(self, layout: cdr.RecordRows, batches: Sequence[Batch],
+             smoothed: Mapping[str, Any] | None = None) -> np.ndarray:
+        """The rows of records for the estimates of one block (same samples in every batch);
+        ``smoothed``: namespace → the smoothed (x, P, v) of the block's rows
+        (:class:`smoother.Smoothed`)."""
         ref = batches[0]
         m = len(ref)
         n = self.n
         rows = layout.empty(m)
         layout.set_log_time(rows, ref.stamp_ns)
-        for i, b in enumerate(batches):
-            p = 5 * i
-            layout.set_stamp(rows, p, b.stamp_ns)
-            layout.field(rows, p, 'position')[:] = b.x
-            layout.field(rows, p + 1, 'data')[:] = b.P.reshape(m, n * n)
-            layout.field(rows, p + 2, 'data')[:, 0] = b.zone.astype(np.uint8)
-            layout.field(rows, p + 3, 'data')[:, 0] = b.v
-            layout.set_stamp(rows, p + 4, b.stamp_ns)
-            pos = layout.field(rows, p + 4, 'position')
-            pos[:, 0] = b.innovation
-            pos[:, 1] = b.innovation_var
+        by_ns = dict(zip(self.spaces, batches))
+        for p, (ns, rel, _, _) in enumerate(self.columns):
+            b = by_ns[ns]
+            if rel == topics.EST_STATE:
+                layout.set_stamp(rows, p, b.stamp_ns)
+                layout.field(rows, p, 'position')[:] = b.x
+            elif rel == topics.EST_COVARIANCE:
+                layout.field(rows, p, 'data')[:] = b.P.reshape(m, n * n)
+            elif rel == topics.EST_ZONE:
+                layout.field(rows, p, 'data')[:, 0] = b.zone.astype(np.uint8)
+            elif rel == topics.EST_BACKLASH:
+                layout.field(rows, p, 'data')[:, 0] = b.v
+            elif rel == EST_INNOVATION:
+                layout.set_stamp(rows, p, b.stamp_ns)
+                pos = layout.field(rows, p, 'position')
+                pos[:, 0] = b.innovation
+                pos[:, 1] = b.innovation_var
+            elif rel == topics.EST_ZONE_PROBABILITIES:
+                layout.field(rows, p, 'data')[:] = b.probabilities
+            else:
+                sm = (smoothed or {})[ns]
+                if rel == _SMOOTHED_STATE:
+                    layout.set_stamp(rows, p, b.stamp_ns)
+                    layout.field(rows, p, 'position')[:] = sm.x
+                elif rel == _SMOOTHED_COVARIANCE:
+                    layout.field(rows, p, 'data')[:] = sm.P.reshape(m, n * n)
+                else:
+                    layout.field(rows, p, 'data')[:, 0] = sm.v
         return rows
 
 
@@ -1828,15 +2475,24 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
                    spaces: dict[str, str], pconf: Mapping[str, PipelineConfig],
                    custom: Mapping[str, str], joint: str | None, overwrite: bool,
                    diag_every: int, progress: Callable[[int, int], None] | None,
-                   fast_read: bool, parallel: bool) -> EstimateSummary:
+                   fast_read: bool, parallel: bool, smooth: bool = False) -> EstimateSummary:
     """:func:`estimate_bag` a block at a time (see there); ``fast_read``: MCAP chunks read
-    directly (raises :class:`_FastReadUnsupported` where that cannot be vouched for)."""
+    directly (raises :class:`_FastReadUnsupported` where that cannot be vouched for).
+    ``smooth``: every pipeline keeps a :class:`smoother.Trace` (in this process: pass
+    ``parallel=False``), and the blocks are written after the last, with the smoothed rows."""
     pipes = {ns: EstimationPipeline(model, pconf[ns]) for ns in spaces}
+    probabilities = _with_probabilities(pipes)
+    if smooth:
+        from .smoother import Trace
+
+        for pipe in pipes.values():
+            pipe.trace = Trace(pipe.estimator)
     stream_in = JointStream(source, info, name, joint, fast=fast_read)
     total = info.topics[name].count
     jname = stream_in.joint
     # numba's loop costs ≈ 0.6 s to import and load, the scalar loop ≈ 2.5 µs per step
-    runner = _PipelineRunner(pipes, parallel, numba=total * len(spaces) >= NUMBA_BAG_STEPS)
+    runner = _PipelineRunner(pipes, parallel, numba=not smooth and (
+        total * len(spaces) >= NUMBA_BAG_STEPS))
     k0 = 0                        # samples handed over so far
 
     def feed(blk: JointBlock) -> list[tuple[tuple[int, list[int]], list[Batch]]]:
@@ -1859,28 +2515,37 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
         # the templates): with a pipeline process both go on at once
         first_block = next(blocks, None)
         early = feed(first_block) if first_block is not None else []
-        rows_of = _EstimateRows(model, list(spaces))
+        rows_of = _EstimateRows(model, list(spaces), probabilities=probabilities,
+                                smoothed=spaces if smooth else ())
         with BagWriter(out, overwrite=overwrite, custom_data=custom, bulk=True) as bag:
-            _add_estimate_topics(bag, spaces, bool(diag_every))
+            _add_estimate_topics(bag, spaces, bool(diag_every), probabilities=probabilities,
+                                 smoothed=spaces if smooth else ())
             layout, row_topics = rows_of.layout(bag)
             out_chunks = _ChunkStream(bag, layout, row_topics)
             last_stamp = 0
             last_diag = -1        # the sample after which /diagnostics was last written
+            deferred: list[tuple[tuple[int, list[int]], list[Batch]]] = []
 
-            def write(meta: tuple[int, list[int]], batches: list[Batch]) -> None:
+            def write(meta: tuple[int, list[int]], batches: list[Batch],
+                      smoothed: Mapping[str, Any] | None = None) -> None:
                 nonlocal last_stamp, last_diag
+                if smooth and smoothed is None:   # written when the smoother has run
+                    deferred.append((meta, batches))
+                    return
                 b0, diag_at = meta        # the block's first sample, its /diagnostics points
                 ref = batches[0]
                 if any(not np.array_equal(b.index, ref.index) for b in batches[1:]):
                     msg = 'internal error: the pipelines returned estimates for different samples'
                     raise AssertionError(msg)   # process drops samples by stamp alone
-                rows = rows_of.fill(layout, batches)
+                rows = rows_of.fill(layout, batches, smoothed)
                 logs = ref.stamp_ns
+                # the latest stamp so far (stamps go back where the pipelines restarted)
+                latest = np.maximum.accumulate(logs) if diag_at and len(logs) else logs
                 inserts = []
                 for j, p in enumerate(diag_at):
                     q = int(np.searchsorted(ref.index, p, side='right'))
                     if q:
-                        last_stamp = max(last_stamp, int(logs[q - 1]))
+                        last_stamp = max(last_stamp, int(latest[q - 1]))
                     if last_stamp:
                         inserts.append((q, topics.DIAGNOSTICS, last_stamp, cdr.diagnostic_array(
                             last_stamp, [diagnostic_status(ns, b.snapshots[j], jname)
@@ -1888,7 +2553,7 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
                     last_diag = b0 + p
                 out_chunks.block(rows, logs, inserts)
                 if len(ref):
-                    last_stamp = max(last_stamp, int(logs[-1]))
+                    last_stamp = max(last_stamp, int(logs.max()))
 
             for meta, batches in early:
                 write(meta, batches)
@@ -1899,6 +2564,18 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
             for meta, batches in runner.drain():
                 write(meta, batches)
             pipes = runner.finish()
+            if smooth:
+                sm = {ns: p.trace.smoothed() for ns, p in pipes.items()}
+                r0 = 0
+                for meta, batches in deferred:
+                    r1 = r0 + len(batches[0])
+                    write(meta, batches, {ns: type(s_)(*(a[r0:r1] for a in s_))
+                                          for ns, s_ in sm.items()})
+                    r0 = r1
+                if any(len(s_.x) != r0 for s_ in sm.values()):
+                    msg = 'internal error: the smoother has other samples than the pipelines'
+                    raise AssertionError(msg)
+                deferred.clear()
             stats = stream_in.finish()
             if diag_every and last_diag != k0 - 1 and last_stamp:
                 out_chunks.block(layout.empty(0), np.zeros(0, dtype=np.int64), [(
@@ -1914,40 +2591,77 @@ def _estimate_per_message(source: str | Path, out: str | Path, model: SandwichMo
                           spaces: dict[str, str], pconf: Mapping[str, PipelineConfig],
                           custom: Mapping[str, str], joint: str | None, topic: str | None,
                           overwrite: bool, diag_every: int,
-                          progress: Callable[[int, int], None] | None) -> EstimateSummary:
-    """:func:`estimate_bag` one message at a time: the reference for the bulk path."""
+                          progress: Callable[[int, int], None] | None,
+                          smooth: bool = False) -> EstimateSummary:
+    """:func:`estimate_bag` one message at a time: the reference for the bulk path.
+
+    Every sample goes through the pipelines first (what each returned, the diagnostics
+    as they were), then the smoother runs (``smooth``) and the messages are written."""
     pipes = {ns: EstimationPipeline(model, pconf[ns]) for ns in spaces}
+    probabilities = _with_probabilities(pipes)
+    if smooth:
+        from .smoother import Trace
+
+        for pipe in pipes.values():
+            pipe.trace = Trace(pipe.estimator)
     samples = read_joint_states(source, joint=joint, topic=topic)
     names = model.state_names
     N = len(samples)
     diag_topic = topics.DIAGNOSTICS
     last_stamp = 0
-    with BagWriter(out, overwrite=overwrite, custom_data=custom) as bag:
-        _add_estimate_topics(bag, spaces, bool(diag_every))
-        tnames = {ns: _estimate_topics(ns) for ns in spaces}
-        stamps, us, vels = samples.stamp_ns.tolist(), samples.u.tolist(), samples.velocity.tolist()
-        for k in range(N):
-            stamp = stamps[k]
-            for ns, pipe in pipes.items():
-                out_k = pipe.process(stamp, us[k], vels[k])
+    # per sample: (ns, stamp, result, zone probabilities) of each estimate, then diagnostics
+    events: list[tuple[str, Any]] = []
+    stamps, us, vels = samples.stamp_ns.tolist(), samples.u.tolist(), samples.velocity.tolist()
+    for k in range(N):
+        stamp = stamps[k]
+        for ns, pipe in pipes.items():
+            for _, out_k in pipe.feed(stamp, us[k], vels[k]):
                 if out_k is None:
                     continue
-                r = out_k.result
-                t = tnames[ns]
-                bag.write(t[topics.EST_STATE], stamp, joint_state(stamp, names, position=r.x))
-                bag.write(t[topics.EST_COVARIANCE], stamp, covariance_array(r.P))
-                bag.write(t[topics.EST_ZONE], stamp, uint8(r.zone))
-                bag.write(t[topics.EST_BACKLASH], stamp, float64(r.v))
-                bag.write(t[EST_INNOVATION], stamp, joint_state(
-                    stamp, INNOVATION_NAMES, position=[r.innovation, r.innovation_var]))
-                last_stamp = max(last_stamp, stamp)
-            if diag_every and ((k + 1) % diag_every == 0 or k == N - 1) and last_stamp:
-                bag.write(diag_topic, last_stamp, diagnostic_array(
-                    last_stamp, [diagnostic_status(ns, p, samples.joint) for ns, p in pipes.items()]))
-            if progress is not None and (k % 200 == 0 or k == N - 1):
-                progress(k + 1, N)
+                probs = out_k.probabilities if ns in probabilities else None
+                events.append(('estimate', (ns, out_k.stamp_ns, out_k.result, probs)))
+                last_stamp = max(last_stamp, out_k.stamp_ns)
+        if diag_every and ((k + 1) % diag_every == 0 or k == N - 1) and last_stamp:
+            events.append(('diagnostics', (last_stamp, [p.counters() for p in pipes.values()])))
+        if progress is not None and (k % 200 == 0 or k == N - 1):
+            progress(k + 1, N)
+    sm = {ns: p.trace.smoothed() for ns, p in pipes.items()} if smooth else {}
+    row = dict.fromkeys(spaces, 0)
+    with BagWriter(out, overwrite=overwrite, custom_data=custom) as bag:
+        _add_estimate_topics(bag, spaces, bool(diag_every), probabilities=probabilities,
+                             smoothed=spaces if smooth else ())
+        tnames = {ns: _estimate_topics(ns, probabilities=ns in probabilities, smoothed=smooth)
+                  for ns in spaces}
+        for kind, value in events:
+            if kind == 'diagnostics':
+                stamp, counters = value
+                bag.write(diag_topic, stamp, diagnostic_array(
+                    stamp, [diagnostic_status(ns, c, samples.joint) for ns, c in zip(spaces, counters)]))
+                continue
+            ns, stamp, r, probs = value
+            t = tnames[ns]
+            bag.write(t[topics.EST_STATE], stamp, joint_state(stamp, names, position=r.x))
+            bag.write(t[topics.EST_COVARIANCE], stamp, covariance_array(r.P))
+            bag.write(t[topics.EST_ZONE], stamp, uint8(r.zone))
+            bag.write(t[topics.EST_BACKLASH], stamp, float64(r.v))
+            bag.write(t[EST_INNOVATION], stamp, joint_state(
+                stamp, INNOVATION_NAMES, position=[r.innovation, r.innovation_var]))
+            if probs is not None:
+                bag.write(t[topics.EST_ZONE_PROBABILITIES], stamp, zone_probabilities_array(probs))
+            if smooth:
+                s_, i = sm[ns], row[ns]
+                bag.write(t[_SMOOTHED_STATE], stamp, joint_state(stamp, names, position=s_.x[i]))
+                bag.write(t[_SMOOTHED_COVARIANCE], stamp, covariance_array(s_.P[i]))
+                bag.write(t[_SMOOTHED_BACKLASH], stamp, float64(s_.v[i]))
+            row[ns] += 1
         counts = dict(bag.counts)
     return EstimateSummary(Path(out), samples, spaces, counts, pipes)
+
+
+def _with_probabilities(pipes: Mapping[str, EstimationPipeline]) -> set[str]:
+    """The namespaces whose estimator gives zone probabilities (imm, pf): the live node's test."""
+    return {ns for ns, p in pipes.items()
+            if getattr(p.estimator, 'zone_probabilities', None) is not None}
 
 
 # =========================================================================== evaluation
@@ -1990,6 +2704,42 @@ def innovation_stats(nu: np.ndarray, S: np.ndarray) -> dict[str, Any]:
         'nis_band': [lo1, hi1],
         'share_in_band': float(np.mean((nis >= lo1) & (nis <= hi1))),
         'lag1_autocorrelation': lag1,
+    }
+
+
+#: the confidence above which :func:`zone_probability_stats` checks the calibration
+CALIBRATION_LEVEL = 0.9
+
+
+def zone_probability_stats(p: np.ndarray, true_zone: np.ndarray, *,
+                           level: float = CALIBRATION_LEVEL) -> dict[str, Any]:
+    """How well zone probabilities (N, 3) match the true zones (N,) (1, 2, 3).
+
+    ``confident_share``: the share of samples where max p ≥ ``level``; ``calibration``:
+    among those, the share where that zone is the true one (≥ ``level`` for calibrated
+    probabilities); ``zone_agreement``: the share where the most probable zone is the true
+    one; ``mean_p_true``: the mean probability given to the true zone; ``brier``: the mean
+    of Σ_i (p_i − [zone = i])².  Rows with a NaN are left out.
+    """
+    p = np.asarray(p, dtype=float).reshape(-1, 3)
+    tz = np.asarray(true_zone).reshape(-1)
+    ok = np.isfinite(p).all(axis=1) & np.isin(tz, ZONES)
+    p, tz = p[ok], tz[ok].astype(np.intp)
+    n = int(tz.size)
+    if n == 0:
+        return {'samples': 0, 'level': level}
+    best = p.argmax(axis=1) + 1
+    sure = p.max(axis=1) >= level
+    onehot = np.zeros_like(p)
+    onehot[np.arange(n), tz - 1] = 1.0
+    return {
+        'samples': n,
+        'level': level,
+        'confident_share': float(np.mean(sure)),
+        'calibration': float(np.mean(best[sure] == tz[sure])) if np.any(sure) else math.nan,
+        'zone_agreement': float(np.mean(best == tz)),
+        'mean_p_true': float(np.mean(p[np.arange(n), tz - 1])),
+        'brier': float(np.mean(np.sum((p - onehot) ** 2, axis=1))),
     }
 
 
@@ -2045,6 +2795,8 @@ def accuracy(est: EstimateSeries, truth: TruthSeries, *, burn_in: int, n1: int,
         ev = ev[np.isfinite(ev)]
         res['backlash_output'] = {'rmse': float(np.sqrt(np.mean(ev ** 2))) if ev.size else math.nan,
                                   'max_abs_error': float(np.max(np.abs(ev))) if ev.size else math.nan}
+    if est.zone_probabilities is not None:
+        res['zone_probabilities'] = zone_probability_stats(est.zone_probabilities[ie], tz)
     if est.zone is not None and np.any(est.zone[ie] > 0):
         ez = est.zone[ie]
         conf = [[int(np.sum((tz == a) & (ez == b))) for b in ZONES] for a in ZONES]
@@ -2117,6 +2869,8 @@ def evaluate_bag(estimate: str | Path, truth: str | Path | None = None, *, burn_
                                                     burn_in=burn_in)
     for ns, est in series.items():
         entry: dict[str, Any] = {'filter': est.filter, 'estimates': len(est)}
+        if est.smoothed_from is not None:
+            entry['smoothed_from'] = est.smoothed_from
         if est.innovation is not None and est.innovation_var is not None:
             entry['innovation'] = innovation_stats(est.innovation[burn_in:],
                                                    est.innovation_var[burn_in:])
@@ -2131,6 +2885,13 @@ def evaluate_bag(estimate: str | Path, truth: str | Path | None = None, *, burn_
                 acc['ratio'] = acc['l2_rms'] / oracle_rms
             entry['accuracy'] = acc
         result['estimators'][ns] = entry
+    if tr is not None:
+        for entry in result['estimators'].values():
+            online = result['estimators'].get(entry.get('smoothed_from'))
+            if online is not None and online['accuracy']['l2_rms'] > 0:
+                # the smoothed L2 RMS over its online filter's (below 1: the smoother helps)
+                entry['accuracy']['l2_rms_over_online'] = (entry['accuracy']['l2_rms']
+                                                           / online['accuracy']['l2_rms'])
     return result
 
 

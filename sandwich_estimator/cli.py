@@ -163,7 +163,8 @@ def _load_commands() -> None:
     import importlib
 
     for module in ('sandwich_estimator.cli_bags', 'sandwich_estimator.cli_live',
-                   'sandwich_estimator.bench', 'sandwich_estimator.identify'):
+                   'sandwich_estimator.bench', 'sandwich_estimator.identify',
+                   'sandwich_estimator.cli_recover'):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:

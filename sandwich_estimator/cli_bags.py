@@ -21,11 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from . import bags
+from . import bags, topics
 from .cli import command
 from .errors import BagError, ConfigError
 from .filters import PRACTICAL, FilterConfig
 from .model import SandwichModel, load_model
+from .particle import ParticleConfig
+from .smoother import SMOOTHABLE
 
 #: DESIGN §2's ratios (seeds 0–4, mean over runs) for the scenario of each shipped bag
 DESIGN_RATIOS: dict[str, dict[str, float]] = {
@@ -69,6 +71,11 @@ class Progress:
         sys.stderr.flush()
 
 
+#: the filters ``sandwich estimate`` runs: the practical ones and the particle filter (slow:
+#: ≈ 1 ms per sample with its default 10 000 particles; ``--particles``)
+ESTIMATE_FILTERS = (*PRACTICAL, 'pf')
+
+
 def _filters(values: Sequence[str] | None) -> list[str]:
     out: list[str] = []
     for v in values or ():
@@ -76,8 +83,8 @@ def _filters(values: Sequence[str] | None) -> list[str]:
             f = f.strip()
             if not f:
                 continue
-            if f not in PRACTICAL:
-                msg = f'--filter: expected one of {", ".join(PRACTICAL)}, found {f!r}'
+            if f not in ESTIMATE_FILTERS:
+                msg = f'--filter: expected one of {", ".join(ESTIMATE_FILTERS)}, found {f!r}'
                 raise ConfigError(msg)
             if f in out:
                 msg = f'--filter: {f} given more than once'
@@ -87,7 +94,8 @@ def _filters(values: Sequence[str] | None) -> list[str]:
 
 
 #: the estimator node's parameters (ros/params.py) that ``--params`` understands
-PARAM_KEYS = ('model', 'joint', 'filter', 'q', 'r', 'gap_factor', 'max_fill', 'diagnostics_period')
+PARAM_KEYS = ('model', 'joint', 'filter', 'q', 'r', 'gap_factor', 'max_fill', 'diagnostics_period',
+              'nis_gate', 'gate_limit', 'psd_every', 'backward_restart')
 #: the node's parameters that mean nothing offline (accepted, ignored)
 PARAM_IGNORED = ('qos', 'qos_depth', 'stale_timeout', 'use_sim_time')
 
@@ -132,15 +140,16 @@ def load_params(path: str | Path, node: str = 'estimator') -> dict[str, Any]:
         if key not in PARAM_KEYS and key not in PARAM_IGNORED:
             msg = f'{path}: unknown estimator parameter {key!r} (known: {", ".join(PARAM_KEYS)})'
             raise ConfigError(msg)
-    for key in ('q', 'r', 'gap_factor', 'diagnostics_period'):
+    for key in ('q', 'r', 'gap_factor', 'diagnostics_period', 'nis_gate', 'backward_restart'):
         if key in values and (isinstance(values[key], bool) or not isinstance(values[key], (int, float))
                               or not math.isfinite(values[key]) or values[key] < 0):
             msg = f'{path}: {key}: expected a number ≥ 0, found {values[key]!r}'
             raise ConfigError(msg)
-    if 'max_fill' in values and (isinstance(values['max_fill'], bool)
-                                 or not isinstance(values['max_fill'], int) or values['max_fill'] < 0):
-        msg = f'{path}: max_fill: expected an integer ≥ 0, found {values["max_fill"]!r}'
-        raise ConfigError(msg)
+    for key, low in (('max_fill', 0), ('gate_limit', 1), ('psd_every', 0)):
+        if key in values and (isinstance(values[key], bool)
+                              or not isinstance(values[key], int) or values[key] < low):
+            msg = f'{path}: {key}: expected an integer ≥ {low}, found {values[key]!r}'
+            raise ConfigError(msg)
     for key in ('model', 'joint', 'filter'):
         if key in values and (not isinstance(values[key], str) or not values[key]):
             msg = f'{path}: {key}: expected a non-empty string, found {values[key]!r}'
@@ -214,13 +223,21 @@ def _estimate_args(p: argparse.ArgumentParser) -> None:
                    help="built-in model or model file (default: the params file's, else the "
                         "model recorded in the bag's metadata, else xaxis)")
     p.add_argument('--filter', action='append', default=None, metavar='F',
-                   help=f'estimator, repeatable or comma-separated: {", ".join(PRACTICAL)} '
+                   help=f'estimator, repeatable or comma-separated: {", ".join(ESTIMATE_FILTERS)} '
                         '(default mkf). One filter writes /estimator/…, several /<filter>/…')
     p.add_argument('--params', default=None, metavar='FILE',
                    help='estimator parameters (the estimator node\'s ROS 2 parameter file, or a '
-                        'flat YAML mapping): model, joint, filter, q, r, gap_factor, max_fill')
+                        'flat YAML mapping): model, joint, filter, q, r, gap_factor, max_fill, '
+                        'nis_gate, gate_limit, psd_every, backward_restart, diagnostics_period')
     p.add_argument('--joint', default=None, help='joint name in joint_states (default x_axis)')
     p.add_argument('--topic', default=None, help='joint_states topic (default /joint_states)')
+    p.add_argument('--particles', type=int, default=None, metavar='N',
+                   help='particles of the pf filter (default 10000)')
+    p.add_argument('--smooth', action='store_true',
+                   help='also write fixed-interval (RTS) smoothed estimates of every filter, '
+                        'beside the online ones: /<ns>/smoothed/state, covariance, '
+                        'backlash_output (filters: ' + ', '.join(SMOOTHABLE) + '; memory grows '
+                        'with the bag, ≈ 1 kB per sample for mkf, 1.9 kB for imm)')
     p.add_argument('--force', action='store_true', help='replace an existing output bag')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
 
@@ -233,8 +250,17 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     info = bags.bag_info(src)
     model, origin = resolve_model(args.model, params, info)
     filters = _filters(args.filter) or _filters([params.get('filter', 'mkf')])
+    rough = [f for f in filters if f not in SMOOTHABLE]
+    if args.smooth and rough:
+        msg = (f'--smooth: {", ".join(rough)} has no smoother (filters with one: '
+               f'{", ".join(SMOOTHABLE)})')
+        raise ConfigError(msg)
     q, r = params.get('q', 0), params.get('r', 0)
-    cfg = FilterConfig(Q=q or None, R=r or None)
+    if args.particles is not None and args.particles < 2:
+        msg = f'--particles: expected an integer ≥ 2, found {args.particles}'
+        raise ConfigError(msg)
+    cfg = (ParticleConfig(Q=q or None, R=r or None, particles=args.particles)
+           if args.particles is not None else FilterConfig(Q=q or None, R=r or None))
     try:
         cfg.resolve(model)
     except ConfigError as err:
@@ -248,7 +274,11 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         topic=args.topic, overwrite=args.force,
         gap_factor=float(params.get('gap_factor', 1.5)), max_fill=int(params.get('max_fill', 1000)),
         diagnostics_period=float(params.get('diagnostics_period', 1.0)),
-        progress=Progress('estimating', enabled=None if not args.quiet else False), info=info)
+        nis_gate=float(params.get('nis_gate', 0.0)) or None,
+        gate_limit=int(params.get('gate_limit', 50)), psd_every=int(params.get('psd_every', 16)),
+        backward_restart=float(params.get('backward_restart', 1.0)),
+        progress=Progress('estimating', enabled=None if not args.quiet else False), info=info,
+        smooth=args.smooth)
     js = summary.joint
     bad = ', '.join(f'{k} {v}' for k, v in sorted(js.malformed.items())) or 'none'
     print(f'{summary.path}: {len(js)} samples of {js.joint!r} from {js.topic} '
@@ -258,6 +288,11 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         print(f'  /{ns}/…  {pipe.config.filter}: {pipe.steps} estimates, rejected: {rej}, '
               f'gaps {pipe.gaps} ({pipe.lost} samples filled), resets {pipe.resets}, '
               f'mean NIS {_fmt(pipe.mean_nis, ".3f")}')
+        if args.smooth:
+            n = summary.counts.get(f'/{ns}/{topics.EST_SMOOTHED}/{topics.EST_STATE}', 0)
+            print(f'  /{ns}/{topics.EST_SMOOTHED}/…  {pipe.config.filter} smoothed: {n} '
+                  f'estimates (RTS over the filter\'s {pipe.trace.steps} steps, '
+                  f'{len(pipe.trace.starts)} interval(s))')
     return 0
 
 
@@ -274,6 +309,11 @@ def _evaluate_args(p: argparse.ArgumentParser) -> None:
                    help="model for a recorded live run (default: the one in the bags' metadata); "
                         'gives the sample time, the L2 states and the oracle')
     p.add_argument('--json', action='store_true', help='print a JSON object instead of tables')
+
+
+def _filter_cell(e: Mapping[str, Any]) -> str:
+    f = e.get('filter') or '-'
+    return f'{f} smoothed' if e.get('smoothed_from') else f
 
 
 def format_evaluation(res: Mapping[str, Any]) -> str:
@@ -293,12 +333,32 @@ def format_evaluation(res: Mapping[str, Any]) -> str:
         rows = []
         for ns, e in ests.items():
             a = e['accuracy']
-            rows.append([ns, e.get('filter') or '-', *(_fmt(x) for x in a['rmse']),
+            rows.append([ns, _filter_cell(e), *(_fmt(x) for x in a['rmse']),
                          *(_fmt(x) for x in a['max_abs_error']), _fmt(a['l2_rms']),
                          _fmt(a.get('ratio'), '.3f'),
                          _fmt(a.get('backlash_output', {}).get('rmse')),
                          _fmt(a.get('zone_agreement'), '.1%')])
         lines += ['', 'accuracy (errors against the actual simulated state)', _table(head, rows)]
+        smoothed = [(ns, e) for ns, e in ests.items() if 'l2_rms_over_online' in e['accuracy']]
+        if smoothed:
+            lines += ['', 'smoothed (RTS over the filter\'s own steps) against online: L2 RMS']
+            for ns, e in smoothed:
+                online = ests[e['smoothed_from']]['accuracy']
+                lines.append(f"  {ns}: {e['accuracy']['l2_rms']:.4g} vs {e['smoothed_from']} "
+                             f"{online['l2_rms']:.4g} (× {e['accuracy']['l2_rms_over_online']:.3f})")
+        probs = [(ns, a['zone_probabilities']) for ns, e in ests.items()
+                 if (a := e['accuracy']).get('zone_probabilities', {}).get('samples')]
+        if probs:
+            level = probs[0][1]['level']
+            head = ['estimator', 'samples', f'share with max p ≥ {level:g}',
+                    'of those, zone right', 'most probable zone right', 'mean p(true zone)',
+                    'Brier score']
+            rows = [[ns, str(z['samples']), _fmt(z['confident_share'], '.1%'),
+                     _fmt(z['calibration'], '.1%'), _fmt(z['zone_agreement'], '.1%'),
+                     _fmt(z['mean_p_true'], '.3f'), _fmt(z['brier'], '.3f')] for ns, z in probs]
+            lines += ['', (f'zone probabilities (…/{topics.EST_ZONE_PROBABILITIES}; calibrated: '
+                           f'where max p ≥ {level:g} that zone is right ≥ {level:.0%} of the time)'),
+                      _table(head, rows)]
         head = ['estimator', 'true zone', 'samples', *(f'rmse {s}' for s in names)]
         rows = []
         for ns, e in ests.items():
@@ -325,6 +385,8 @@ def format_evaluation(res: Mapping[str, Any]) -> str:
             'share in χ²₁ 95% band', 'lag-1 corr']
     rows = []
     for ns, e in ests.items():
+        if e.get('smoothed_from'):
+            continue                      # the innovations are its online filter's
         s = e.get('innovation')
         if not s or not s.get('samples'):
             rows.append([ns, '0', '-', '-', '-', '-', '-', '-'])
@@ -335,7 +397,7 @@ def format_evaluation(res: Mapping[str, Any]) -> str:
                      _fmt(s['share_in_band'], '.1%'), _fmt(s['lag1_autocorrelation'], '.3f')])
     lines += ['', ('innovations (NIS = ν²/S; a consistent filter: mean NIS in the band, 95% of '
                    'samples in the χ²₁ band)'), _table(head, rows)]
-    if any(not e.get('innovation') for e in ests.values()):
+    if any(not e.get('innovation') and not e.get('smoothed_from') for e in ests.values()):
         lines.append(f'(no …/{bags.EST_INNOVATION} topic for some estimators: no NIS for them)')
     return '\n'.join(lines)
 
@@ -382,11 +444,14 @@ def plot_figures(estimate: str | Path, truth: str | Path, out_dir: str | Path, *
                  states: Sequence[str] | None = None) -> list[Path]:
     """PNG figures of an estimate bag against the truth; returns the files written.
 
-    states_<ns>.png (estimates and truth per state, the paper's Fig. 5–8),
-    errors.png (estimation errors per state, every estimator, Fig. 11–14),
+    states_<ns>.png (estimates and truth per state, the paper's Fig. 5–8; with the
+    smoothed estimates of ``sandwich estimate --smooth`` beside the online ones),
+    errors.png (estimation errors per state, every estimator, Fig. 11–14; smoothed dotted),
     mkf_vs_kf.png (L2 states: MKF against the conventional KF), zones.png,
-    characteristic.png (backlash output against input, Fig. 10 and 15).
+    zone_probabilities.png (for the estimators that give them, imm and pf: p(zone) against
+    the true zone), characteristic.png (backlash output against input, Fig. 10 and 15).
     ``states`` limits the states_<ns>.png figures to those namespaces (default: all).
+    Namespaces with a ``/`` (``a/b``) name their figure ``states_a_b.png``.
     """
     import matplotlib
 
@@ -411,11 +476,22 @@ def plot_figures(estimate: str | Path, truth: str | Path, out_dir: str | Path, *
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    colours = {'mkf': 'tab:blue', 'kf': 'tab:red', 'mkf_paper': 'tab:green', 'estimator': 'tab:blue'}
+    colours = {'mkf': 'tab:blue', 'kf': 'tab:red', 'mkf_paper': 'tab:green', 'estimator': 'tab:blue',
+               'mkf_aug': 'tab:orange', 'imm': 'tab:purple', 'pf': 'tab:brown'}
+    online = [ns for ns in series if series[ns].smoothed_from is None]
+    smoothed_of = {series[ns].smoothed_from: ns for ns in series
+                   if series[ns].smoothed_from is not None}
 
     def label(ns: str) -> str:
-        f = series[ns].filter or ns
-        return FILTER_LABELS.get(f, f) + ('' if ns == f else f' (/{ns})')
+        est = series[ns]
+        f = est.filter or est.smoothed_from or ns
+        own = est.smoothed_from or ns
+        return (FILTER_LABELS.get(f, f) + (' smoothed' if est.smoothed_from else '')
+                + ('' if own == f else f' (/{ns})'))
+
+    def colour(ns: str) -> str | None:
+        est = series[ns]
+        return colours.get(est.filter or est.smoothed_from or ns)
 
     def on_truth(ns: str) -> tuple[np.ndarray, np.ndarray]:
         """Indices (estimate, truth-window) of the common stamps in the window."""
@@ -436,28 +512,33 @@ def plot_figures(estimate: str | Path, truth: str | Path, out_dir: str | Path, *
         fig.suptitle(title)
         return fig, axes[:, 0]
 
-    for ns in series:
+    for ns in online:
         if states is not None and ns not in states:
             continue
         ie, it = on_truth(ns)
-        fig, axes = fig_rows(n, f'state estimates: {label(ns)}')
+        sm = smoothed_of.get(ns)
+        fig, axes = fig_rows(n, f'state estimates: {label(ns)}' + (' and smoothed' if sm else ''))
         for j, ax in enumerate(axes):
             ax.plot(tt, tr.x[win_t][:, j], color='black', lw=1.0, label='truth')
-            ax.plot(tt[it], series[ns].x[ie, j], color=colours.get(series[ns].filter or ns, 'tab:blue'),
+            ax.plot(tt[it], series[ns].x[ie, j], color=colour(ns) or 'tab:blue',
                     lw=0.9, ls='--', label='estimate')
+            if sm is not None:
+                se, st = on_truth(sm)
+                ax.plot(tt[st], series[sm].x[se, j], color='tab:cyan', lw=0.9, ls='-',
+                        alpha=0.9, label='smoothed (RTS)')
             ax.set_ylabel(names[j])
             ax.grid(alpha=0.3)
         axes[0].legend(loc='upper right', fontsize=8)
         axes[-1].set_xlabel('time [s]')
         fig.tight_layout()
-        save(fig, f'states_{ns}.png')
+        save(fig, f'states_{ns.replace("/", "_")}.png')
 
     fig, axes = fig_rows(n, 'estimation errors (estimate − truth)')
     for ns in series:
         ie, it = on_truth(ns)
         for j, ax in enumerate(axes):
             ax.plot(tt[it], series[ns].x[ie, j] - tr.x[win_t][it, j], lw=0.8,
-                    color=colours.get(series[ns].filter or ns), label=label(ns))
+                    ls=':' if series[ns].smoothed_from else '-', color=colour(ns), label=label(ns))
     for j, ax in enumerate(axes):
         ax.set_ylabel(f'error {names[j]}')
         ax.grid(alpha=0.3)
@@ -466,7 +547,7 @@ def plot_figures(estimate: str | Path, truth: str | Path, out_dir: str | Path, *
     fig.tight_layout()
     save(fig, 'errors.png')
 
-    by_filter = {series[ns].filter or ns: ns for ns in series}
+    by_filter = {series[ns].filter or ns: ns for ns in online}
     if 'mkf' in by_filter and 'kf' in by_filter:
         n1 = model.n1 if model is not None else n // 2
         l2 = list(range(n1, n))
@@ -490,8 +571,7 @@ def plot_figures(estimate: str | Path, truth: str | Path, out_dir: str | Path, *
     axes[0].set_ylabel('truth')
     for ax, (ns, zone) in zip(axes[1:], zoned.items()):
         ie, it = on_truth(ns)
-        ax.step(tt[it], zone[ie], where='post', lw=1.0,
-                color=colours.get(series[ns].filter or ns))
+        ax.step(tt[it], zone[ie], where='post', lw=1.0, color=colour(ns))
         ax.step(tt, tr.zone[win_t], where='post', color='black', lw=0.6, alpha=0.35)
         ax.set_ylabel(series[ns].filter or ns)
     for ax in axes:
@@ -502,17 +582,33 @@ def plot_figures(estimate: str | Path, truth: str | Path, out_dir: str | Path, *
     fig.tight_layout()
     save(fig, 'zones.png')
 
+    probs = {ns: p for ns in online if (p := series[ns].zone_probabilities) is not None}
+    if probs:
+        fig, axes = fig_rows(3 * len(probs), 'zone probabilities (grey: the true zone)')
+        for r, (ns, p) in enumerate(probs.items()):
+            ie, it = on_truth(ns)
+            for i, zname in enumerate(('up', 'memory', 'down')):
+                ax = axes[3 * r + i]
+                ax.fill_between(tt, 0.0, (tr.zone[win_t] == i + 1).astype(float), step='post',
+                                color='0.85', lw=0)
+                ax.plot(tt[it], p[ie, i], lw=0.9, color=colour(ns))
+                ax.set_ylim(-0.05, 1.05)
+                ax.set_ylabel(f'{series[ns].filter or ns}\np({zname})', fontsize=8)
+                ax.grid(alpha=0.3)
+        axes[-1].set_xlabel('time [s]')
+        fig.tight_layout()
+        save(fig, 'zone_probabilities.png')
+
     if model is not None and np.any(np.isfinite(tr.v)):
         C1, n1 = np.asarray(model.C1), model.n1
         fig, ax = plt.subplots(figsize=(6.5, 5.5))
         o_true = tr.x[:, :n1] @ C1
         ax.plot(o_true, tr.v, color='black', lw=1.2, label='truth')
-        for ns in series:
+        for ns in online:
             est = series[ns]
             if est.v is None:
                 continue
-            ax.plot(est.x[:, :n1] @ C1, est.v, lw=0.6, alpha=0.8,
-                    color=colours.get(est.filter or ns), label=label(ns))
+            ax.plot(est.x[:, :n1] @ C1, est.v, lw=0.6, alpha=0.8, color=colour(ns), label=label(ns))
         ax.set_xlabel('backlash input o = C1 x1')
         ax.set_ylabel('backlash output v')
         ax.set_title('backlash input–output characteristic (whole bag)')

@@ -28,6 +28,15 @@ DEFAULT_JOINT = 'x_axis'
 #: Float64MultiArray layout labels of ``~/covariance`` (row-major n×n)
 COVARIANCE_DIMS = ('rows', 'cols')
 
+#: the Float64MultiArray layout label of ``~/zone_probabilities`` (one dim of size 3:
+#: p(up), p(memory), p(down)), as :mod:`.ros.conversions` builds it
+ZONE_PROBABILITIES_DIM = 'zone'
+
+#: the sub-namespace of an estimator's fixed-interval smoothed estimates in a bag written by
+#: ``sandwich estimate --smooth``: ``/<ns>/smoothed/state``, ``…/covariance``,
+#: ``…/backlash_output`` (offline only; the live node never publishes them)
+EST_SMOOTHED = 'smoothed'
+
 
 def estimator_topic(node: str, name: str) -> str:
     """The absolute name of an estimator's private topic, e.g. ``/estimator/state``."""

@@ -683,3 +683,27 @@ def test_bulk_writer_takes_single_messages_too(tmp_path: Path) -> None:
                 w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
     assert all_messages(path) == all_messages(ref)
     assert metadata(path) == metadata(ref)
+
+
+def test_estimate_of_a_looped_bag_restarts_as_the_node_does(tmp_path: Path) -> None:
+    """A record played three times (its stamps going back 2.4 s each time): the bulk and
+    per-message paths restart the filter on each loop (the pipeline's rule, the live
+    node's too), and every loop's estimates equal the first's."""
+    N, plays = 120, 3
+    stamps = np.tile(BASE + T_NS * np.arange(N, dtype=np.int64), plays)
+    u = np.tile(np.sin(0.3 * np.arange(N)), plays)
+    v = np.tile(0.01 * np.cos(0.2 * np.arange(N)), plays)
+    src = _joint_bag(tmp_path / 'looped', stamps, u, v, logs=BASE + T_NS * np.arange(N * plays))
+    got, ref = _estimate_both(src, tmp_path, 'looped', filters=['mkf', 'imm'])
+    for pipe in (*got.pipelines.values(), *ref.pipelines.values()):
+        assert pipe.restarts == plays - 1 and not pipe.rejected
+    est = bags.read_estimates(tmp_path / 'looped_False')
+    for ns in ('mkf', 'imm'):
+        s = est[ns]
+        assert len(s) == N * plays
+        by_stamp: dict[int, list[np.ndarray]] = {}
+        for stamp, x in zip(s.stamp_ns.tolist(), s.x):
+            by_stamp.setdefault(stamp, []).append(x)
+        assert len(by_stamp) == N and all(len(xs) == plays for xs in by_stamp.values())
+        assert max(float(np.max(np.abs(xs[j] - xs[0])))
+                   for xs in by_stamp.values() for j in range(1, plays)) == 0.0

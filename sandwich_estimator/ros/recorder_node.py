@@ -19,6 +19,11 @@ last message still has it.  Parameters:
 - ``max_messages`` (int, 0 = no limit), ``duration`` (double s, 0 = no limit): finish
   after that many messages or that long after the first one;
 - ``compress`` (bool, true): zstd chunk compression;
+- ``chunk_period`` (double s, 1.0; 0 = by size only): close the MCAP chunk being filled
+  and hand it to the file this often (besides every 1 MiB), so that a recorder killed
+  (SIGKILL, power to the process lost) loses at most the last period: what lies before it
+  is recovered into a complete bag by ``sandwich recover OUTPUT`` (the unfinished bag is
+  left in ``.<name>.*.partial/<name>`` beside ``output``, without metadata.yaml);
 - ``model`` (string, empty): a built-in model name or model file, written into the
   metadata as bags made by this package carry it, so that ``sandwich evaluate`` and
   ``sandwich plot`` know the sample time, the L2 states and the oracle without ``--model``.
@@ -58,6 +63,24 @@ DRAIN = 64
 SKIPPED_BY_DEFAULT = ('/rosout', '/parameter_events')
 
 
+def flush_chunk(writer: bags.BagWriter) -> bool:
+    """Close the MCAP chunk ``writer`` is filling, if it holds a message, and flush the
+    file, so that a process killed afterwards leaves every message so far in whole chunks
+    (the operating system has them: a crash of the process loses nothing, of the machine
+    whatever it had not yet written to disk).  True if a chunk was written.
+
+    rosbags' MCAP storage keeps its chunk in memory until 1 MiB or the end; this reaches
+    into it (the storage of ``BagWriter(bulk=False)``) and does nothing for another.
+    """
+    storage = getattr(getattr(writer, '_writer', None), 'storage', None)
+    chunk = getattr(storage, 'chunk', None)
+    if storage is None or chunk is None or not getattr(chunk, 'msgs', None):
+        return False
+    storage.close_chunk()
+    storage.bio.flush()
+    return True
+
+
 class RecorderNode(Node):
     """Subscribes to the selected topics and writes every message to an MCAP bag."""
 
@@ -90,6 +113,9 @@ class RecorderNode(Node):
         self.first_ns: int | None = None
         self._discover()
         self._timer = self.create_timer(self.discovery_period, self._discover)
+        self.chunks_flushed = 0
+        self._chunk_timer = (self.create_timer(self.chunk_period, self.flush_chunk)
+                             if self.chunk_period > 0 else None)
         what = ', '.join(self.topic_selection) if self.topic_selection else 'every topic'
         self.get_logger().info(f'recording {what} into {self.output}')
 
@@ -110,6 +136,8 @@ class RecorderNode(Node):
         self.max_messages = int(get('max_messages', 0, 'finish after this many messages (0: no limit)'))
         self.duration = float(get('duration', 0.0, 'finish this many s after the first message'))
         self.compress = bool(get('compress', True, 'zstd chunk compression'))
+        self.chunk_period = float(get('chunk_period', 1.0, 'seconds between MCAP chunks written '
+                                      'to the file (0: by size only, 1 MiB)'))
         self.model_name = str(get('model', '', 'model (built-in name or file) written into '
                                   'the metadata (empty: none)'))
         if not self.output:
@@ -125,6 +153,9 @@ class RecorderNode(Node):
             raise ConfigError(f'max_messages: expected ≥ 0, found {self.max_messages}')
         if not (math.isfinite(self.duration) and self.duration >= 0):
             raise ConfigError(f'duration: expected a number ≥ 0, found {self.duration!r}')
+        if not (math.isfinite(self.chunk_period) and self.chunk_period >= 0):
+            raise ConfigError(
+                f'chunk_period: expected a number ≥ 0, found {self.chunk_period!r}')
 
     # ----------------------------------------------------------------- subscriptions
     def _discover(self) -> None:
@@ -196,6 +227,15 @@ class RecorderNode(Node):
         if (self.max_messages and self.received >= self.max_messages) or (
                 self.duration and now - (self.first_ns or now) >= self.duration * 1e9):
             self.close()
+
+    def flush_chunk(self) -> bool:
+        """Close the chunk being filled (if it holds a message) and push it to the file."""
+        with self._lock:
+            if self.writer is None or self.finished.is_set():
+                return False
+            done = flush_chunk(self.writer)
+        self.chunks_flushed += done
+        return done
 
     # ----------------------------------------------------------------- finishing
     @property
