@@ -11,7 +11,13 @@ Sections (each a list of rows with median, spread and ratios):
 * ``bag``      offline throughput of ``sandwich estimate`` on a one-hour bag it writes, against
   rosbags' own read + deserialize of that bag;
 * ``live``     latency from the ``joint_states`` stamp to ``~/state`` received in another
-  process, against a bare rclpy echo, inside a loopback-only network namespace.
+  process, against a bare rclpy echo, inside a loopback-only network namespace;
+* ``load``     (only when asked for: ``--only load`` or ``--only all``; issue 5 item 13)
+  the simulator at 20× the model's rate into an ``mkf`` estimator process for 60 s, then
+  8 axes (/axis1 … /axis8, the node's default ``imm``, the model's rate) each with its own
+  estimator process; per case samples sent / received / lost, the estimators' own
+  latency figures and their RSS over the run; ``imm``'s highest loss-free rate (20×,
+  10×, 5×), and the rate the stock ``simulator_node`` timer reaches at 20×.
 
 Timings are interleaved (every candidate once per repeat, in turn), so load from other
 processes spreads over all of them; only ratios measured in the same run mean much.
@@ -41,7 +47,9 @@ import numpy as np
 
 from .cli import command
 
-SECTIONS = ('step', 'sequence', 'batch', 'bag', 'live')
+SECTIONS = ('step', 'sequence', 'batch', 'bag', 'live', 'load')
+#: what runs without --only (``load`` takes ~3 minutes more: ask for it, or --only all)
+DEFAULT_SECTIONS = ('step', 'sequence', 'batch', 'bag', 'live')
 
 #: a bare echo slower than this (median, ms) means the machine was too loaded to judge latency
 LIVE_SANE_ECHO_MS = 5.0
@@ -70,7 +78,7 @@ class Row:
     def cells(self) -> list[str]:
         if self.median is None:
             return [self.name, '-', '-', self.unit, '-', self.note]
-        ratio = '' if self.ratio is None else f'{self.ratio:.2f}× {self.ratio_to}'
+        ratio = '' if self.ratio is None else f'{_fmt(self.ratio)}× {self.ratio_to}'
         spread = ('' if self.lo is None or self.hi is None
                   else f'{_fmt(self.lo)}–{_fmt(self.hi)}')
         return [self.name, _fmt(self.median), spread, self.unit, ratio, self.note]
@@ -449,6 +457,8 @@ def bench_step(model: Any, repeats: int, *, quick: bool) -> tuple[list[Row], dic
             diff = max(diff, float(np.max(np.abs(kf.x.ravel() - est.x))))
         extra['filterpy_vs_kf_max_abs_diff'] = diff
 
+    beyond = _beyond_step_candidates(model, ul, yl, vel, period, N)
+    cands.update(beyond)
     samples = interleaved(cands, repeats)
     rows = [_row('step', name, 'us/step', s) for name, s in samples.items()]
     if fp_row is not None:
@@ -467,7 +477,78 @@ def bench_step(model: Any, repeats: int, *, quick: bool) -> tuple[list[Row], dic
         rr = by[f'{mode} estimator.step (numpy reference)']
         rr.ratio = rr.median / fr.median  # type: ignore[operator]
         rr.ratio_to = f'slower than {mode} fast'
+    for name in BEYOND:                  # the node's path: what the pipeline adds to the step
+        srow, prow = by[beyond_label(name, 'step')], by[beyond_label(name, 'node')]
+        if srow.median is not None and prow.median is not None:
+            prow.note = f'{prow.median - srow.median:+.1f} µs over its estimator.step'
+    extra['pf_particles'] = _pf_default().particles
     return rows, extra
+
+
+#: the estimators beyond the paper (issue 7), timed in the step and sequence sections
+BEYOND = ('mkf_aug', 'imm', 'pf')
+
+
+def _pf_default() -> Any:
+    from .particle import ParticleConfig
+
+    return ParticleConfig()
+
+
+def beyond_label(name: str, kind: str) -> str:
+    """Row name of an issue-7 estimator: ``kind`` step (estimator.step), node
+    (pipeline.process, what the node calls) or run (the whole-sequence ``run``)."""
+    what = {'step': 'estimator.step', 'node': 'pipeline.process (node path)',
+            'run': 'run (whole sequence)'}[kind]
+    label = f'{name} {what}'
+    if name == 'pf':
+        label += f', {_pf_default().particles} particles (default)'
+    return label
+
+
+def _beyond_warmup() -> int:
+    """Untimed samples before the timing: the pf runs the imm for its first
+    ``init_samples`` samples, so every estimator is timed from a few samples after that."""
+    return _pf_default().init_samples + 10
+
+
+def _beyond_step_candidates(model: Any, ul: list[float], yl: list[float], vel: list[float],
+                            period: int, N: int) -> dict[str, Callable[[], float]]:
+    """Timers (µs per sample) of ``mkf_aug``, ``imm`` and ``pf``: estimator.step, and
+    ``EstimationPipeline.process`` as the node calls it; each timed after the warm-up."""
+    from .filters import make_estimator
+    from .pipeline import EstimationPipeline, PipelineConfig
+
+    warm = _beyond_warmup()
+    counts = {'mkf_aug': N // 4, 'imm': N // 16, 'pf': N // 40}    # ~25 ms each per repeat
+    out: dict[str, Callable[[], float]] = {}
+
+    def timer(make: Callable[[], Callable[[int], Any]], count: int) -> Callable[[], float]:
+        def run() -> float:
+            f = make()
+            t0 = time.perf_counter()
+            for k in range(warm, warm + count):
+                f(k)
+            return (time.perf_counter() - t0) / count * 1e6
+        return run
+
+    for name in BEYOND:
+        count = max(5, min(counts[name], N - warm))
+
+        def make_step(name: str = name) -> Callable[[int], Any]:
+            st = make_estimator(name, model).step
+            for k in range(warm):
+                st(ul[k], yl[k])
+            return lambda k: st(ul[k], yl[k])
+
+        def make_node(name: str = name) -> Callable[[int], Any]:
+            proc = EstimationPipeline(model, PipelineConfig(filter=name)).process
+            for k in range(warm):
+                proc((k + 1) * period, ul[k], vel[k])
+            return lambda k: proc((k + 1) * period, ul[k], vel[k])
+        out[beyond_label(name, 'step')] = timer(make_step, count)
+        out[beyond_label(name, 'node')] = timer(make_node, count)
+    return out
 
 
 def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
@@ -542,9 +623,29 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
                     runner('mkf', 'numba', N_o, m, seq), N_o)
             cands[f'mkf run, numba generic loop, orders {n1}+{n2}'] = per_step(
                 runner('mkf', 'numba-generic', N_o, m, seq), N_o)
+    # the estimators beyond the paper: their run is a loop over step (no compiled loop)
+    from .filters import make_estimator
+
+    warm = _beyond_warmup()
+    for name, count in (('mkf_aug', n_ref), ('imm', n_ref // 8), ('pf', n_ref // 20)):
+        def run_beyond(name: str = name, count: int = count) -> float:
+            est = make_estimator(name, model)
+            est.run(u[:warm], y[:warm])              # untimed: the pf's imm start
+            t0 = time.perf_counter()
+            est.run(u[warm:warm + count], y[warm:warm + count])
+            return (time.perf_counter() - t0) / count * 1e6
+        cands[beyond_label(name, 'run')] = run_beyond
     samples = interleaved(cands, repeats)
     rows += [_row('sequence', name, 'us/step', s) for name, s in samples.items()]
     by = {r.name: r for r in rows}
+    mkf_loop = by.get('mkf run, numba loop')
+    if mkf_loop is None or mkf_loop.median is None:
+        mkf_loop = by['mkf run, pure-Python fallback']
+    for name in BEYOND:
+        r = by[beyond_label(name, 'run')]
+        r.ratio = r.median / mkf_loop.median  # type: ignore[operator]
+        r.ratio_to = f'slower than mkf {mkf_loop.name.split(", ", 1)[1]}'
+        r.note = 'a Python loop over estimator.step'
     for mode in SwitchedKalmanFilter.MODES:
         base = by.get(f'{mode} run, numba loop')
         if base is None or base.median is None:
@@ -1012,6 +1113,158 @@ def _live_child(opts: dict[str, Any]) -> dict[str, Any]:
         shutil.rmtree(logs, ignore_errors=True)
 
 
+# --------------------------------------------------------------------------- load
+
+
+#: the load section's cases: (key, seconds, quick seconds)
+LOAD_FAST_S = (60.0, 15.0)
+LOAD_AXES_S = (20.0, 10.0)
+LOAD_IMM_S = (15.0, 8.0)
+LOAD_STOCK_S = (10.0, 6.0)
+#: imm's loss-free rate is looked for at these speed factors, fastest first
+LOAD_IMM_SPEEDS = (20.0, 10.0, 5.0)
+
+
+def _load_child(opts: dict[str, Any]) -> dict[str, Any]:
+    """Inside the namespace: the load cases one after another (see :func:`bench_load`)."""
+    from .cli_live import LOAD_AXES, LOAD_FAST, LoadGroup, run_load
+
+    if os.environ.get('SANDWICH_NETNS') != '1' or os.environ.get(
+            'ROS_AUTOMATIC_DISCOVERY_RANGE') != 'LOCALHOST':
+        return {'error': 'refusing to start DDS outside a loopback-only network namespace'}
+    q = 1 if opts.get('quick') else 0
+    out: dict[str, Any] = {}
+
+    def log(*a: Any) -> None:
+        print(*a, file=sys.stderr, flush=True)
+    try:
+        out['fast'] = run_load([LoadGroup('20x', (LOAD_FAST,), 20.0, 'mkf')],
+                               seconds=LOAD_FAST_S[q], warmup=10.0 if not q else 5.0, log=log)
+        out['axes'] = run_load([LoadGroup('8 axes', LOAD_AXES, 1.0, 'imm')],
+                               seconds=LOAD_AXES_S[q], warmup=5.0 if not q else 3.0, log=log)
+        out['imm'] = []
+        for speed in LOAD_IMM_SPEEDS:
+            r = run_load([LoadGroup(f'imm {speed:g}x', (LOAD_FAST,), speed, 'imm')],
+                         seconds=LOAD_IMM_S[q], warmup=3.0, log=log)
+            out['imm'].append(r)
+            if r['axes'][0]['lost'] == 0 and not r['problems']:
+                break
+        out['stock'] = run_load([LoadGroup('stock 20x', (LOAD_FAST,), 20.0, 'mkf', host='own')],
+                                seconds=LOAD_STOCK_S[q], warmup=3.0, log=log)
+    except Exception as err:      # noqa: BLE001 (reported as a row: what failed)
+        out['error'] = f'{type(err).__name__}: {err}'
+    return out
+
+
+def bench_load(*, quick: bool) -> tuple[list[Row], dict[str, Any]]:
+    """Issue 5 item 13: 20× the model's rate for 60 s, and 8 axes with an estimator each."""
+    names = ('20× rate, mkf: samples lost', '8 axes, imm: samples lost')
+    reason = _module_found('rclpy', 'sensor_msgs', 'sandwich_estimator.ros.estimator_node')
+    wrapped: Any = None
+    if reason is None:
+        wrapped = _netns_command([sys.executable, '-m', 'sandwich_estimator.bench', '--load-child',
+                                  json.dumps({'quick': quick})])
+        if isinstance(wrapped, str):
+            reason = wrapped
+    if reason is not None:
+        return [_missing('load', n, 'samples', reason) for n in names], {}
+    cmd, env = wrapped
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, 9)
+        proc.communicate()
+        return [_missing('load', n, 'samples', 'the load run timed out') for n in names], {}
+    try:
+        data = json.loads(stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        tail = (stderr.strip() or stdout.strip())[-300:].replace('\n', ' | ')
+        return [_missing('load', n, 'samples', f'the load child failed ({proc.returncode}): '
+                         f'{tail}') for n in names], {}
+    rows = load_rows(data)
+    if 'error' in data:
+        rows.append(_missing('load', 'load run', 'samples', data['error']))
+    extra: dict[str, Any] = {'load_processes': sum(
+        r.get('processes', 0) for k in ('fast', 'axes', 'stock') if isinstance(r := data.get(k), dict))}
+    return rows, extra
+
+
+def load_rows(data: dict[str, Any]) -> list[Row]:
+    """The load section's rows from :func:`_load_child`'s figures."""
+    rows: list[Row] = []
+
+    def one(name: str, unit: str, value: float, note: str = '', ratio: float | None = None,
+            ratio_to: str = '') -> None:
+        r = Row('load', name, unit, value, value, value, 1, ratio=ratio, ratio_to=ratio_to,
+                note=note)
+        rows.append(r)
+
+    def case(label: str, res: dict[str, Any]) -> None:
+        axes = res['axes']
+        sent = sum(a['sent'] for a in axes)
+        lost = sum(a['lost'] for a in axes)
+        gaps = sum(max(0, a['gaps']) for a in axes)
+        rate = [a['sent_rate_hz'] for a in axes]
+        target = axes[0]['target_rate_hz']
+        per = '' if len(axes) == 1 else f' each ({len(axes)} estimators)'
+        one(f'{label}: samples lost', 'samples', float(lost),
+            f'sent {sent} at {min(rate):.1f}–{max(rate):.1f}/s{per} (asked {target:g}/s) over '
+            f'{res["seconds"]:g} s; received {sum(a["received"] for a in axes)}; stamp gaps '
+            f'{gaps}; reliable, qos_depth 1000; load {res["load_average"][0]}'
+            + (f'; {"; ".join(res["problems"])}' if res['problems'] else ''))
+        p50 = [a['latency_ms']['p50'] for a in axes]
+        p99 = [a['latency_ms']['p99'] for a in axes]
+        worst = [a['latency_ms']['p99_worst'] for a in axes]
+        one(f'{label}: latency median (receive → publish, in the node)', 'ms',
+            statistics.median(p50), (f'p99 {statistics.median(p99):.3g} ms (median of the '
+                                     f'1000-sample windows after the warm-up), worst window '
+                                     f'{max(worst):.3g} ms') + (
+                '' if len(axes) == 1 else f'; medians over the {len(axes)} estimators, worst of all'))
+        one(f'{label}: latency p99', 'ms', statistics.median(p99))
+        dev = [a['rss_MB']['deviation'] for a in axes]
+        warm = [a['rss_MB']['warm'] for a in axes]
+        end = [a['rss_MB']['end'] for a in axes]
+        start = [a['rss_MB']['start'] for a in axes]
+        one(f'{label}: estimator RSS change after the warm-up (largest)', '%', 100 * max(dev),
+            f'RSS {min(start):.1f}–{max(start):.1f} MB at the first sample, '
+            f'{min(warm):.1f}–{max(warm):.1f} MB after {res["warmup_s"]:g} s, '
+            f'{min(end):.1f}–{max(end):.1f} MB at the end')
+        cpu = [a['cpu_share'] for a in axes]
+        one(f'{label}: estimator CPU', 'cores', sum(cpu) / len(cpu),
+            f'per estimator; simulator process {axes[0]["simulator_cpu_share"]:.2f}')
+
+    if isinstance(data.get('fast'), dict):
+        case('20× rate, mkf', data['fast'])
+    if isinstance(data.get('axes'), dict):
+        case('8 axes, imm', data['axes'])
+    ramp = data.get('imm') or []
+    if ramp:
+        best = None
+        parts = []
+        for r in ramp:
+            a = r['axes'][0]
+            parts.append(f'{a["target_rate_hz"]:g}/s: {a["lost"]} of {a["sent"]} lost')
+            if a['lost'] == 0 and not r['problems']:
+                best = a['sent_rate_hz']
+        one('imm estimator, highest loss-free rate tried', 'samples/s',
+            math.nan if best is None else best,
+            '; '.join(parts) + f' ({ramp[0]["seconds"]:g} s each, load '
+            f'{ramp[-1]["load_average"][0]})')
+        if best is None:
+            rows[-1].median = None
+            rows[-1].note = 'not measured: every rate tried lost samples; ' + rows[-1].note
+    stock = data.get('stock')
+    if isinstance(stock, dict):
+        a = stock['axes'][0]
+        one('stock simulator_node at speed_factor 20: rate reached', 'samples/s',
+            a['sent_rate_hz'], f'its rclpy timer skips the periods it misses; '
+            f'{a["lost"]} lost at the estimator', ratio=a['sent_rate_hz'] / a['target_rate_hz'],
+            ratio_to=f'of the {a["target_rate_hz"]:g}/s asked')
+    return rows
+
+
 # --------------------------------------------------------------------------- goals and output
 
 
@@ -1077,6 +1330,15 @@ def goals(rows: list[Row]) -> list[Goal]:
         out.append(Goal(f'estimator node added latency ({rate})', '≤ 0.3 ms median over echo',
                         '-' if r is None or r.median is None else f'{r.median:.3f} ms',
                         None if r is None or r.median is None else r.median <= 0.3))
+    for label in ('20× rate, mkf', '8 axes, imm'):         # issue 5 item 13, when measured
+        lost, dev = by.get(f'{label}: samples lost'), by.get(
+            f'{label}: estimator RSS change after the warm-up (largest)')
+        if lost is not None and lost.median is not None:
+            out.append(Goal(f'load: {label}', 'no sample lost (reliable)', f'{lost.median:.0f} lost',
+                            lost.median == 0))
+        if dev is not None and dev.median is not None:
+            out.append(Goal(f'load: {label}, memory', 'RSS flat within 10 %',
+                            f'{dev.median:.2f} % largest change after the warm-up', dev.median <= 10))
     r = by.get('estimator node, highest rate without loss')
     out.append(Goal('estimator node keeps up', '≥ 2 k samples/s, no loss',
                     '-' if r is None or r.median is None else f'{r.median:.0f} samples/s',
@@ -1139,8 +1401,9 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument('--model', default='xaxis', help='built-in model or model file (default xaxis)')
     p.add_argument('--repeats', type=int, default=9, help='repeats per figure (default 9)')
     p.add_argument('--quick', action='store_true', help='shorter runs, a 10-minute bag, fewer repeats (about a minute)')
-    p.add_argument('--only', default=','.join(SECTIONS),
-                   help=f'comma-separated sections (default all: {",".join(SECTIONS)})')
+    p.add_argument('--only', default=','.join(DEFAULT_SECTIONS),
+                   help=f'comma-separated sections of {",".join(SECTIONS)}, or all '
+                        f'(default {",".join(DEFAULT_SECTIONS)}; load takes ~3 min more)')
     p.add_argument('--json', action='store_true', help='print a JSON object instead of the table')
     p.add_argument('--markdown', action='store_true',
                    help='print Markdown tables (for the README) instead of plain text')
@@ -1152,6 +1415,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .model import load_model
 
     sections = [s for s in args.only.split(',') if s]
+    if sections == ['all']:
+        sections = list(SECTIONS)
     unknown = [s for s in sections if s not in SECTIONS]
     if unknown:
         print(f'ERROR: --only: unknown section {unknown[0]!r} (expected {", ".join(SECTIONS)})',
@@ -1176,8 +1441,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 r, e = bench_batch(model, repeats, quick=args.quick)
             elif section == 'bag':
                 r, e = bench_bag(repeats, quick=args.quick, tmp=tmp)
-            else:
+            elif section == 'live':
                 r, e = bench_live(quick=args.quick)
+            else:
+                r, e = bench_load(quick=args.quick)
             rows += r
             extra[section] = e
     gl = goals(rows)
@@ -1224,6 +1491,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 if __name__ == '__main__':
     if len(sys.argv) == 3 and sys.argv[1] == '--live-child':
         print(json.dumps(_live_child(json.loads(sys.argv[2]))))
+        sys.exit(0)
+    if len(sys.argv) == 3 and sys.argv[1] == '--load-child':
+        print(json.dumps(_load_child(json.loads(sys.argv[2]))))
         sys.exit(0)
     from .cli import main
     sys.exit(main(['bench', *sys.argv[1:]]))

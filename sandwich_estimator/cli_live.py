@@ -15,6 +15,11 @@ where neither works fall back to loopback-only discovery with a warning.
 - ``latency``: ``estimator_node`` in its own process fed at 50 Hz from this one; prints the
   median and p99 of receive ``joint_states`` → publish ``~/state`` (the node's own figure)
   and of the round trip seen from here.
+
+:func:`run_load` (issue 5 item 13; ``sandwich bench --only load`` and ``test/test_load.py``)
+runs estimator processes, one namespace per axis, fed by simulators paced to a multiple of
+the model's rate (:func:`simulators_main`), and reports per estimator the samples sent,
+received and lost, its latency figures and its memory over the run.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import shlex
 import shutil
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -524,9 +530,9 @@ def format_demo(r: DemoResult) -> str:
         per = ', '.join(f'{t} {n}' for t, n in counts.items()
                         if t.endswith(('/joint_states', '/state', '/zone_probabilities',
                                        '/diagnostics')))
-        head = (f'bag           {r.bag["path"]}: {r.bag["messages"]} messages on '
-                f'{len(counts)} topics ({per}, …)')
-        lines += ['', head, '  evaluate and plot it:']
+        bag_line = (f'bag           {r.bag["path"]}: {r.bag["messages"]} messages on '
+                    f'{len(counts)} topics ({per}, …)')
+        lines += ['', bag_line, '  evaluate and plot it:']
         lines += [f'    {c}' for c in r.bag['commands']]
     for problem in r.problems:
         lines.append(f'WARNING: {problem}')
@@ -698,3 +704,445 @@ def cmd_latency(args: argparse.Namespace) -> int:
         for problem in r['problems']:
             print(f'WARNING: {problem}')
     return 1 if r['problems'] else 0
+
+
+# --------------------------------------------------------------------------- load (issue 5, item 13)
+
+
+#: the axes' namespaces of the load run's many-estimator case (one namespace per axis)
+LOAD_AXES = tuple(f'/axis{i}' for i in range(1, 9))
+#: the namespace of the load run's fast axis (the simulator at 20× the model's rate)
+LOAD_FAST = '/fast'
+#: RSS readings this far into the run (s after the first sample) are the warm-up
+LOAD_WARMUP_S = 10.0
+#: the paced simulators' niceness below the default, where allowed (root): they stand for a
+#: drive interface, which runs above the estimators on a rig
+LOAD_SOURCE_NICE = 5
+#: how long a stopped paced simulator waits for its samples to be acknowledged (a loaded
+#: estimator process may take a while; the default 0.5 s of the node executables loses
+#: the samples still unacknowledged when its writer goes)
+LOAD_FLUSH_S = 10.0
+
+
+@dataclass(frozen=True)
+class LoadGroup:
+    """Axes run alike: one estimator process per namespace, fed by a simulator.
+
+    ``host``: ``'paced'`` runs one :class:`~.ros.simulator_node.SimulatorNode` per
+    namespace in a single process, each paced to its rate (a machine's drive interface
+    publishing every axis; :func:`simulators_main`); ``'own'`` gives each axis its own
+    stock ``simulator_node`` process, paced by its rclpy timer.
+    """
+
+    name: str
+    namespaces: tuple[str, ...]
+    speed_factor: float = 1.0
+    filter: str = 'imm'
+    host: str = 'paced'
+
+
+def _rss_kb(pid: int) -> int | None:
+    """VmRSS of a process (kB) from /proc/<pid>/status; None once it is gone."""
+    try:
+        for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _cpu_s(pid: int) -> float | None:
+    """User + system CPU time of a process (s) from /proc/<pid>/stat; None once it is gone."""
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class _StampCounter:
+    """Counts ``joint_states`` of one namespace by stamp: how many arrived here, how many the
+    simulator sent (its stamps are t0 + k·T, so first to last stamp counts every sample
+    sent even if this listener missed one), and the rate they arrived at."""
+
+    def __init__(self, node: Any, topic: str, period_ns: int, qos: Any) -> None:
+        from sensor_msgs.msg import JointState
+
+        self._type = JointState
+        self.topic = topic
+        self.period_ns = period_ns
+        self.count = 0
+        self.first: int | None = None
+        self.last: int | None = None
+        self.holes = 0                              #: stamp steps other than T seen here
+        self.t_first = 0.0                          #: time.monotonic() of the first sample
+        self.t_last = 0.0
+        self.sub = node.create_subscription(JointState, topic, self._on, qos)
+
+    def _on(self, msg: Any) -> None:
+        from rclpy.exceptions import InvalidHandle
+
+        self._note(msg)
+        sub = self.sub
+        for _ in range(256):          # what else waits: one executor round each is too slow
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(self._type, False)
+            except InvalidHandle:
+                return
+            if taken is None:
+                return
+            self._note(taken[0])
+
+    def _note(self, msg: Any) -> None:
+        stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        now = time.monotonic()
+        if self.first is None:
+            self.first, self.t_first = stamp, now
+        elif stamp != (self.last or 0) + self.period_ns:
+            self.holes += 1
+        self.last, self.t_last = stamp, now
+        self.count += 1
+
+    @property
+    def sent(self) -> int:
+        if self.first is None or self.last is None:
+            return 0
+        return (self.last - self.first) // self.period_ns + 1
+
+    @property
+    def rate(self) -> float:
+        span = self.t_last - self.t_first
+        return (self.count - 1) / span if self.count > 1 and span > 0 else math.nan
+
+
+def simulators_main(argv: Sequence[str] | None = None) -> int:
+    """One process, one ``SimulatorNode`` per namespace, each paced at speed_factor / T.
+
+    ``argv``: ``SPEED_FACTOR WAIT_FOR_SUBSCRIBERS NAMESPACE...``; axis i (from 0) has seed i.
+    The nodes' own timers are stopped: this loop calls :meth:`SimulatorNode.publish_sample`
+    on each node when its next sample is due, catching up at once on samples that fell due
+    while the process was not running (an rclpy timer instead skips them: the stock
+    ``simulator_node`` at speed_factor 20 reaches ~900 of 1000 samples/s on an idle 2-core
+    machine and a third of that under load). So the mean rate is the one asked for, and a
+    stall arrives as a burst, as from a real drive whose driver process was held up.
+    A node starts (t0) once its ``wait_for_subscribers`` are matched. Parameter services
+    and /rosout are off. Ends cleanly on SIGINT or SIGTERM, like the node executables;
+    prints one JSON line: samples published and the largest catch-up burst of each axis.
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from .ros import flush_publishers, signals_noted
+    from .ros.simulator_node import SimulatorNode
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    speed, wait, namespaces = float(args[0]), int(args[1]), args[2:]
+    try:                     # a drive interface runs above the rest (where allowed: root)
+        niceness = os.nice(-LOAD_SOURCE_NICE)
+    except OSError:
+        niceness = os.nice(0)
+    with signals_noted() as pending:
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        nodes: list[Any] = []
+        try:
+            for i, ns in enumerate(namespaces):
+                node = SimulatorNode(
+                    namespace=ns, start_parameter_services=False, enable_rosout=False,
+                    parameter_overrides=[Parameter('speed_factor', value=speed),
+                                         Parameter('wait_for_subscribers', value=wait),
+                                         Parameter('seed', value=i)])
+                node.stop()                          # paced here, not by its timer
+                nodes.append(node)
+            period = nodes[0].settings.timer_period if nodes else 1.0
+            due: list[float | None] = [None] * len(nodes)   # perf_counter of the next sample
+            began = [math.nan] * len(nodes)
+            burst = [0] * len(nodes)
+            while nodes and not pending and rclpy.ok():
+                now = time.perf_counter()
+                for i, node in enumerate(nodes):
+                    d = due[i]
+                    if d is None:                    # not started: subscribers matched yet?
+                        if node.publish_sample() is not None:
+                            began[i] = time.perf_counter()       # sample 0 went out
+                            due[i] = began[i] + period
+                        continue
+                    n = 0
+                    while d <= now and not pending:
+                        node.publish_sample()
+                        d += period
+                        n += 1
+                    due[i] = d
+                    burst[i] = max(burst[i], n)
+                started = [d for d in due if d is not None]
+                wake = min(started) if len(started) == len(due) else now + 0.005
+                delay = wake - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+        finally:
+            end = time.perf_counter()
+            for node in nodes:       # the estimators may lag: wait for them to acknowledge
+                flush_publishers(node, timeout_sec=max(0.1, end + LOAD_FLUSH_S - time.perf_counter()))
+            # per axis: samples published; seconds from sample 0 to the stop; samples due by
+            # then (fewer published: the process was held up when it was stopped)
+            print(json.dumps({ns: {'published': n.plant.k, 'seconds': end - b, 'largest_burst': m,
+                                   'due': int((end - b) / period) + 1 if math.isfinite(b) else 0,
+                                   'niceness': niceness}
+                              for ns, n, b, m in zip(namespaces, nodes, began, burst)}),
+                  flush=True)
+            for node in nodes:
+                node.destroy_node()
+            rclpy.try_shutdown()
+    return 0
+
+
+_SIMULATORS = ('import sys; from sandwich_estimator.cli_live import simulators_main; '
+               'sys.exit(simulators_main())')
+
+
+def run_load(groups: Sequence[LoadGroup], *, seconds: float, warmup: float = LOAD_WARMUP_S,
+             model_name: str = 'xaxis', domain_id: int | None = None,
+             log: Any = None) -> dict[str, Any]:
+    """Every group's estimators and simulators at once, as processes, for ``seconds``.
+
+    The estimators start first; once each has published /diagnostics, the simulators
+    (:class:`LoadGroup` ``host``), each waiting for its estimator. This process listens to
+    ``/diagnostics`` (the estimators' counters and latency figures), to the
+    ``joint_states`` of stock simulators (which do not report what they sent; the paced
+    ones print it), and reads every process's VmRSS and CPU time once a second. After
+    ``seconds`` from the first sample of every axis the simulators stop (SIGINT), the
+    estimators take what is queued (until /diagnostics counts every sample sent, at most
+    15 s), then stop. Per estimator: samples sent, received, lost (sent − received), stamp
+    gaps; latency p50/p99 from its /diagnostics (receive → publish ~/state over its last
+    1000 samples; median and worst of the windows after the warm-up); RSS (see
+    :func:`_rss_summary`) and CPU share, and the same of its simulator process.
+    """
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from .ros import conversions as conv
+    from .testing.harness import Harness, reliable_qos
+
+    model = load_model(model_name)
+    period_ns = round(model.sample_time * 1e9)
+    say = log or (lambda *a: None)
+    t_drained = math.nan
+    cpu0 = sum(os.times()[:2])
+    t_begin = time.monotonic()
+    names = [ns for g in groups for ns in g.namespaces]
+    if len(set(names)) != len(names):
+        raise ConfigError(f'load: every axis needs its own namespace, found {names}')
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    with tempfile.TemporaryDirectory(prefix='sandwich-load-') as tmp, \
+            Harness(require_private=False, domain_id=domain_id) as h:
+        from .testing.harness import NodeProcess
+
+        def start(name: str, cmd: list[str]) -> Any:
+            p = NodeProcess(name, cmd, log_dir=Path(tmp), env=env, require_private=False)
+            procs.append(p)
+            return p
+
+        procs: list[Any] = []
+        problems: list[str] = []
+        paced: dict[str, dict[str, float]] = {}    # what the paced simulators say they sent
+        # the stock simulator_node says nothing of what it sent: count its joint_states here
+        # (the paced simulators report their counts, and this listener stays off their topics)
+        counters = {ns: _StampCounter(h.listener, f'{ns}/{topics.JOINT_STATES}', period_ns,
+                                      reliable_qos(1000))
+                    for g in groups if g.host != 'paced' for ns in g.namespaces}
+        diags = h.collect(DiagnosticArray, topics.DIAGNOSTICS)
+        status_name = {ns: f'{ns}/{topics.DEFAULT_ESTIMATOR}: state estimate' for ns in names}
+        estimators: dict[str, Any] = {}
+        simulators: dict[str, Any] = {}          # namespace → its simulator process
+        rss: dict[str, list[tuple[float, int]]] = {}
+        cpu: dict[str, list[tuple[float, float]]] = {}     # CPU seconds used, by process
+        t_ref: list[float] = []                  # time.monotonic() of the first sample
+
+        def alive() -> bool:
+            for p in procs:
+                if p.returncode is not None:
+                    msg = f'{p.name} ended early with exit code {p.returncode}: {_last_line(p)}'
+                    raise LiveError(msg)
+            return True
+
+        def seen_status(ns: str) -> bool:
+            return any(st.name == status_name[ns] for m in diags.messages for st in m.status)
+
+        def final(ns: str) -> dict[str, str] | None:
+            """The values of the estimator's last /diagnostics status."""
+            for m in reversed(diags.messages):
+                for st in m.status:
+                    if st.name == status_name[ns]:
+                        return conv.status_values(st)
+            return None
+
+        def sample_rss() -> None:
+            t = time.monotonic() - (t_ref[0] if t_ref else time.monotonic())
+            for p in procs:
+                kb = _rss_kb(p.popen.pid)
+                if kb is not None:
+                    rss.setdefault(p.name, []).append((t if t_ref else -1.0, kb))
+                cpu_s = _cpu_s(p.popen.pid)
+                if cpu_s is not None:
+                    cpu.setdefault(p.name, []).append((t if t_ref else -1.0, cpu_s))
+
+        try:
+            for g in groups:
+                for ns in g.namespaces:
+                    estimators[ns] = start(f'estimator{ns.replace("/", "_")}', _node_cmd(
+                        ESTIMATOR_MODULE, '-r', f'__ns:={ns}', '-p', f'model:={model_name}',
+                        '-p', f'filter:={g.filter}'))
+            sample_rss()                                     # the start: just launched
+            h.spin_until(lambda: alive() and all(seen_status(ns) for ns in names),
+                         timeout_sec=DISCOVERY_TIMEOUT + 30.0 * len(names) / 8,
+                         what='/diagnostics from every estimator')
+            sample_rss()                                     # up, before any sample
+            say(f'load: {len(names)} estimators up; starting the simulators')
+            for g in groups:
+                wait = 1 if g.host == 'paced' else 2         # its estimator (and this listener)
+                if g.host == 'paced':
+                    p = start(f'simulators_{g.name}', [sys.executable, '-c', _SIMULATORS,
+                                                       repr(g.speed_factor), str(wait),
+                                                       *g.namespaces])
+                    simulators.update({ns: p for ns in g.namespaces})
+                else:
+                    for i, ns in enumerate(g.namespaces):
+                        simulators[ns] = start(f'simulator{ns.replace("/", "_")}', _node_cmd(
+                            SIMULATOR_MODULE, '-r', f'__ns:={ns}', '-p', f'model:={model_name}',
+                            '-p', f'speed_factor:={float(g.speed_factor)!r}',
+                            '-p', f'wait_for_subscribers:={wait}', '-p', f'seed:={i}'))
+            def started(ns: str) -> bool:
+                if ns in counters:
+                    return counters[ns].count > 0
+                v = final(ns)
+                return v is not None and int(v['messages']) > 0
+            h.spin_until(lambda: alive() and all(started(ns) for ns in names),
+                         timeout_sec=DISCOVERY_TIMEOUT, what='the first sample of every axis')
+            t_ref.append(time.monotonic())
+            timer = h.listener.create_timer(1.0, sample_rss)
+            sample_rss()
+            h.spin_until(lambda: alive() and time.monotonic() - t_ref[0] >= seconds,
+                         timeout_sec=seconds + 10.0, what=f'{seconds:g} s of samples')
+            sample_rss()
+            h.listener.destroy_timer(timer)
+            t_stop = time.monotonic()
+            for p in dict.fromkeys(simulators.values()):
+                p.stop(signal.SIGINT, timeout_sec=LOAD_FLUSH_S + 10.0)
+            paced.update(_paced_counts(simulators, problems))
+
+            # the estimators take what is queued: wait until each reports in /diagnostics
+            # after the stop as many messages as were sent (the stock simulator_node does
+            # not say: the same count twice), at most 15 s
+            seen: dict[str, list[int]] = {ns: [] for ns in names}
+            n_diag = len(diags)
+
+            def drained() -> bool:
+                nonlocal n_diag
+                for m in diags.messages[n_diag:]:
+                    for st in m.status:
+                        for ns in names:
+                            if st.name == status_name[ns]:
+                                seen[ns].append(int(conv.status_values(st)['messages']))
+                n_diag = len(diags)
+                return all(v and (v[-1] >= int(paced[ns]['published']) if ns in paced else (
+                    len(v) >= 2 and v[-1] == v[-2])) for ns, v in seen.items())
+            try:
+                h.spin_until(drained, timeout_sec=15.0, what='the estimators to drain')
+            except TimeoutError:
+                pass                                 # what is missing counts as lost
+            t_drained = time.monotonic() - t_stop
+        finally:
+            for p in reversed(procs):
+                code = p.stop(signal.SIGINT)
+                if code != 0 or 'Traceback' in p.stderr():
+                    problems.append(f'{p.name} exited with code {code}: {_last_line(p)}')
+            if not paced:
+                paced.update(_paced_counts(simulators, problems))
+    axes = []
+    for g in groups:
+        for ns in g.namespaces:
+            c = counters.get(ns)
+            v = final(ns) or {}
+            windows = []                             # (p50, p99) of each diagnostics window
+            for t_arr, m in zip(diags.arrivals_ns, diags.messages):
+                for st in m.status:
+                    if st.name == status_name[ns]:
+                        vals = conv.status_values(st)
+                        windows.append((t_arr / 1e9, float(vals.get('latency p50 (ms)', 'nan')),
+                                        float(vals.get('latency p99 (ms)', 'nan'))))
+            t0_mono = t_ref[0] if t_ref else 0.0
+            after = [(a, b) for t, a, b in windows if t - t0_mono >= warmup
+                     and math.isfinite(a)] or [(a, b) for _, a, b in windows if math.isfinite(a)]
+            est_rss = rss.get(estimators[ns].name, [])
+            sim_rss = rss.get(simulators[ns].name, [])
+            pub = paced.get(ns, {})
+            sent = int(pub['published']) if pub else (c.sent if c is not None else -1)
+            rate = (sent / pub['seconds'] if pub.get('seconds') else
+                    c.rate if c is not None else math.nan)
+            axes.append({
+                'group': g.name, 'namespace': ns, 'filter': g.filter, 'host': g.host,
+                'target_rate_hz': g.speed_factor / model.sample_time,
+                'sent': sent, 'sent_rate_hz': rate, 'largest_burst': pub.get('largest_burst'),
+                'due': pub.get('due'),
+                'received': int(v.get('messages', -1)), 'estimates': int(v.get('estimates', -1)),
+                'lost': sent - int(v.get('messages', 0)), 'gaps': int(v.get('gaps', -1)),
+                'lost_by_stamps': int(v.get('lost', -1)),
+                'source_niceness': pub.get('niceness'),
+                'latency_ms': {
+                    'p50': statistics.median(a for a, _ in after) if after else math.nan,
+                    'p99': statistics.median(b for _, b in after) if after else math.nan,
+                    'p99_worst': max(b for _, b in after) if after else math.nan,
+                    'windows': len(after)},
+                'rss_MB': _rss_summary(est_rss, warmup),
+                'simulator_rss_MB': _rss_summary(sim_rss, warmup),
+                'cpu_share': _cpu_share(cpu.get(estimators[ns].name, [])),
+                'simulator_cpu_share': _cpu_share(cpu.get(simulators[ns].name, [])),
+            })
+    own = os.times()
+    t_end = time.monotonic()
+    return {'model': model.name, 'seconds': seconds, 'warmup_s': warmup,
+            'groups': [g.__dict__ for g in groups], 'axes': axes, 'problems': problems,
+            'processes': len(procs), 'drain_s': t_drained,
+            'startup_s': (t_ref[0] - t_begin) if t_ref else math.nan,
+            'wall_s': t_end - t_begin,
+            'listener_cpu_s': own.user + own.system - cpu0,
+            'load_average': [round(v, 2) for v in os.getloadavg()]}
+
+
+def _paced_counts(simulators: dict[str, Any], problems: list[str]) -> dict[str, dict[str, float]]:
+    """What the stopped paced simulator processes printed: per namespace, samples published,
+    seconds run and the largest catch-up burst."""
+    out: dict[str, dict[str, float]] = {}
+    for p in dict.fromkeys(simulators.values()):
+        if p.name.startswith('simulators_') and p.returncode is not None:
+            try:
+                out.update(json.loads(p.stdout().strip().splitlines()[-1]))
+            except (IndexError, json.JSONDecodeError):
+                problems.append(f'{p.name} printed no counts: {_last_line(p)}')
+    return out
+
+
+def _rss_summary(readings: Sequence[tuple[float, int]], warmup: float) -> dict[str, float]:
+    """RSS (MB) at the first sample, after the warm-up, at the end, its largest value after
+    the warm-up, and the largest |RSS − RSS after the warm-up| after the warm-up relative
+    to it (``deviation``; 0.1 = 10 %)."""
+    if not readings:
+        return {'start': math.nan, 'warm': math.nan, 'end': math.nan, 'max': math.nan,
+                'deviation': math.nan, 'readings': 0}
+    run = [kb for t, kb in readings if t >= 0] or [readings[-1][1]]
+    later = [kb for t, kb in readings if t >= warmup] or [readings[-1][1]]
+    warm = later[0]
+    return {'start': run[0] / 1024, 'warm': warm / 1024, 'end': readings[-1][1] / 1024,
+            'max': max(later) / 1024,
+            'deviation': max(abs(kb - warm) for kb in later) / warm, 'readings': len(later)}
+
+
+def _cpu_share(readings: Sequence[tuple[float, float]]) -> float:
+    """CPU time used per second of the run (1.0 = one core busy), first sample to the end."""
+    run = [(t, c) for t, c in readings if t >= 0]
+    if len(run) < 2 or run[-1][0] <= run[0][0]:
+        return math.nan
+    return (run[-1][1] - run[0][1]) / (run[-1][0] - run[0][0])
