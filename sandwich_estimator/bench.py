@@ -731,11 +731,14 @@ def _module_found(*names: str) -> str | None:
     return None
 
 
+# The process's own peak is VmHWM: ru_maxrss of RUSAGE_SELF keeps the peak of the process
+# before its execve (here the bench's, hundreds of MB), VmHWM belongs to the new image.
 _RSS_WRAPPER = (
     'import resource, sys\n'
     'from sandwich_estimator.cli import main\n'
     'code = main(sys.argv[1:])\n'
-    'me = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n'
+    'me = next(int(line.split()[1]) for line in open("/proc/self/status") '
+    'if line.startswith("VmHWM:"))\n'
     'kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss\n'
     'sys.stderr.write(f"\\nMAXRSS_KB {me} {kids}\\n")\n'
     'sys.exit(code)\n')
