@@ -9,22 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# pip here warns about every configured local index location it skips, and setuptools
-# about every editable install (the lenient finder); hide only those two notices.
-pip_quiet() {
-    .venv/bin/python -W 'ignore:Editable installation' -m pip "$@" 2>&1 |
-        { grep -v "^WARNING: Location '.*' is ignored" || true; }
-}
-
-if [ ! -x .venv/bin/python ]; then
-    echo "==> creating .venv with ${PYTHON:-python3} ($("${PYTHON:-python3}" --version 2>&1))"
-    "${PYTHON:-python3}" -m venv .venv
-fi
-echo "==> installing sandwich_estimator[ros,test] into .venv"
-start=$SECONDS
-pip_quiet install -q --upgrade pip
-pip_quiet install -q -e '.[ros,test]'
-echo "    done in $((SECONDS - start)) s"
+. scripts/_venv.sh
+venv_install ros,test
 
 have_path=0
 for arg in "$@"; do
