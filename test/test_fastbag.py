@@ -394,7 +394,8 @@ def _dirty_samples(N: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
         elif kind == 5:
             v[k] = np.inf
         elif kind == 6:
-            v[k], v[k + 1] = 1.7e305, -1.7e305            # overflow: unhealthy, reset
+            v[k], v[k + 1] = 1.7e305, -1.7e305            # absurd: bad_velocity by default;
+            #                                               let through, overflow: unhealthy
         elif kind == 7:
             stamps[k] = stamps[k - 1] + T_NS // 2 + 1     # early but later
         else:
@@ -417,7 +418,10 @@ def _per_sample(pipe: EstimationPipeline, stamps: np.ndarray, u: np.ndarray, v: 
 def _compare_pipelines(filter_: str, stamps: np.ndarray, u: np.ndarray, v: np.ndarray,
                        block: int) -> EstimationPipeline:
     model = load_model('xaxis')
-    cfg = PipelineConfig(filter=filter_, filter_config=FilterConfig(Q=1e-4, R=1e-3))
+    # velocities up to 1e308 m/s let through, so that the overflow makes the filter unhealthy
+    # (the default max_abs_velocity, 1e6, refuses them before: bad_velocity)
+    cfg = PipelineConfig(filter=filter_, filter_config=FilterConfig(Q=1e-4, R=1e-3),
+                         max_abs_velocity=1e308)
     a, b = EstimationPipeline(model, cfg), EstimationPipeline(model, cfg)
     N = stamps.size
     snaps = set(range(37, N, 50))
@@ -552,7 +556,9 @@ def test_estimate_writes_the_reference_messages_for_dirty_input(tmp_path: Path) 
                                   filters=['mkf_paper', 'mkf', 'kf', 'mkf_aug'],
                                   diagnostics_period=0.7)
     pipe = ref.pipelines['mkf']
-    assert pipe.resets >= 2 and pipe.rejected['unhealthy'] >= 1 and pipe.rejected['zero_stamp']
+    # the absurd velocities are refused as bad (the unhealthy path: test_process_many_…)
+    assert pipe.resets >= 1 and pipe.rejected['zero_stamp'] and pipe.rejected['bad_velocity'] >= 4
+    assert 'unhealthy' not in pipe.rejected
 
 
 def test_estimate_with_numbas_loop_writes_the_reference_messages(tmp_path: Path,
