@@ -902,37 +902,44 @@ def _netns_command(cmd: list[str]) -> tuple[list[str], dict[str, str]] | str:
             'inside scripts/ros_sandbox.sh, or set SANDWICH_NETNS=1 inside such a namespace')
 
 
+def _run_child(flag: str, quick: bool, timeout: float, what: str
+               ) -> tuple[dict[str, Any], list[str], dict[str, str]] | str:
+    """Run ``python -m sandwich_estimator.bench FLAG`` in a loopback-only namespace (its
+    own process group, so that a timeout ends the nodes it started as well): its JSON
+    figures and the command, or why there are none."""
+    reason = _module_found('rclpy', 'sensor_msgs', 'sandwich_estimator.ros.estimator_node')
+    if reason is not None:
+        return reason
+    wrapped = _netns_command([sys.executable, '-m', 'sandwich_estimator.bench', flag,
+                              json.dumps({'quick': quick})])
+    if isinstance(wrapped, str):
+        return wrapped
+    cmd, env = wrapped
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, 9)
+        proc.communicate()
+        return f'{what} timed out'
+    try:
+        return json.loads(stdout.strip().splitlines()[-1]), cmd, env
+    except (IndexError, json.JSONDecodeError):
+        tail = (stderr.strip() or stdout.strip())[-300:].replace('\n', ' | ')
+        return f'{what} failed ({proc.returncode}): {tail}'
+
+
 def bench_live(*, quick: bool) -> tuple[list[Row], dict[str, Any]]:
     """Latency joint_states stamp → ``~/state`` received elsewhere, vs a bare echo; max rate."""
     names = [n.format(rate=r) for r in ('50 Hz', '1 kHz') for n in LIVE_ROWS]
     names += ['estimator node, highest rate without loss',
               'estimator node, highest rate without loss, as asked of the sender']
-    reason = _module_found('rclpy', 'sensor_msgs', 'sandwich_estimator.ros.estimator_node')
-    wrapped: Any = None
-    if reason is None:
-        wrapped = _netns_command([sys.executable, '-m', 'sandwich_estimator.bench', '--live-child',
-                                  json.dumps({'quick': quick})])
-        if isinstance(wrapped, str):
-            reason = wrapped
-    if reason is not None:
-        return [_missing('live', n, 'ms' if 'rate' not in n else 'samples/s', reason)
+    got = _run_child('--live-child', quick, 120 if quick else 240, 'the live measurement')
+    if isinstance(got, str):
+        return [_missing('live', n, 'ms' if 'rate' not in n else 'samples/s', got)
                 for n in names], {}
-    cmd, env = wrapped
-    # its own process group, so that a timeout ends the nodes it started as well
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=120 if quick else 240)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, 9)
-        proc.communicate()
-        return [_missing('live', n, 'ms', 'the live measurement timed out') for n in names], {}
-    try:
-        data = json.loads(stdout.strip().splitlines()[-1])
-    except (IndexError, json.JSONDecodeError):
-        tail = (stderr.strip() or stdout.strip())[-300:].replace('\n', ' | ')
-        return [_missing('live', n, 'ms', f'the live child failed ({proc.returncode}): {tail}')
-                for n in names], {}
+    data, cmd, env = got
     if 'error' in data:
         return [_missing('live', n, 'ms', data['error']) for n in names], {}
     rows: list[Row] = []
@@ -1168,30 +1175,10 @@ def _load_child(opts: dict[str, Any]) -> dict[str, Any]:
 def bench_load(*, quick: bool) -> tuple[list[Row], dict[str, Any]]:
     """Issue 5 item 13: 20× the model's rate for 60 s, and 8 axes with an estimator each."""
     names = ('20× rate, mkf: samples lost', '8 axes, imm: samples lost')
-    reason = _module_found('rclpy', 'sensor_msgs', 'sandwich_estimator.ros.estimator_node')
-    wrapped: Any = None
-    if reason is None:
-        wrapped = _netns_command([sys.executable, '-m', 'sandwich_estimator.bench', '--load-child',
-                                  json.dumps({'quick': quick})])
-        if isinstance(wrapped, str):
-            reason = wrapped
-    if reason is not None:
-        return [_missing('load', n, 'samples', reason) for n in names], {}
-    cmd, env = wrapped
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=600)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, 9)
-        proc.communicate()
-        return [_missing('load', n, 'samples', 'the load run timed out') for n in names], {}
-    try:
-        data = json.loads(stdout.strip().splitlines()[-1])
-    except (IndexError, json.JSONDecodeError):
-        tail = (stderr.strip() or stdout.strip())[-300:].replace('\n', ' | ')
-        return [_missing('load', n, 'samples', f'the load child failed ({proc.returncode}): '
-                         f'{tail}') for n in names], {}
+    got = _run_child('--load-child', quick, 600, 'the load run')
+    if isinstance(got, str):
+        return [_missing('load', n, 'samples', got) for n in names], {}
+    data = got[0]
     rows = load_rows(data)
     if 'error' in data:
         rows.append(_missing('load', 'load run', 'samples', data['error']))
