@@ -149,7 +149,7 @@ def compare(
     rmse = {name: np.sqrt(sq_err[name] / count).tolist() for name in names}
     us_per_step = {name: 1e6 * seconds[name] / (samples * len(seeds)) for name in names}
     zone_agreement: dict[str, float | None] = {
-        name: (agree[name] / count if name != 'kf' else None) for name in names}
+        name: (agree[name] / count if name not in ('kf', 'smooth_kf') else None) for name in names}
     q_out: float | list[Any] = float(model.Q[0, 0]) if np.allclose(
         model.Q, model.Q[0, 0] * np.eye(model.n)) else model.Q.tolist()
     return Comparison(model=model.name, excitation=kind, Q=q_out, R=model.R,
