@@ -158,22 +158,41 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _load_commands() -> None:
-    """Import the modules that register further subcommands (optional parts)."""
+#: the optional modules and the subcommands each registers (the table only picks what to
+#: import: a command it does not name, or a stale entry, imports them all)
+COMMAND_MODULES: dict[str, tuple[str, ...]] = {
+    'sandwich_estimator.cli_bags': ('make-bags', 'estimate', 'evaluate', 'plot', 'bags-report'),
+    'sandwich_estimator.cli_live': ('demo', 'latency'),
+    'sandwich_estimator.bench': ('bench',),
+    'sandwich_estimator.identify': ('identify',),
+    'sandwich_estimator.cli_recover': ('recover',),
+}
+
+
+def _load_commands(argv: Sequence[str] | None = None) -> None:
+    """Import the modules that register further subcommands (optional parts).
+
+    With ``argv``, only the module of its subcommand (the first argument, if
+    :data:`COMMAND_MODULES` names it): each import compiles its module's source where
+    no bytecode is cached, ≈ 0.1 s for all of them, a start-up cost of every command.
+    Otherwise (``--help``, an unknown command) all of them.
+    """
     import importlib
 
-    for module in ('sandwich_estimator.cli_bags', 'sandwich_estimator.cli_live',
-                   'sandwich_estimator.bench', 'sandwich_estimator.identify',
-                   'sandwich_estimator.cli_recover'):
+    name = argv[0] if argv else None
+    modules = [m for m, names in COMMAND_MODULES.items() if name in names]
+    for module in modules or list(COMMAND_MODULES):
         try:
             importlib.import_module(module)
         except ModuleNotFoundError as err:
             if err.name != module:
                 raise
+    if modules and name not in COMMANDS:
+        _load_commands()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    _load_commands()
+    _load_commands(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
         code: int = args.func(args)
