@@ -115,17 +115,74 @@ def typestore() -> Typestore:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+def _own_fielddefs() -> dict[str, Any]:
+    """ROS 2 Jazzy's field definitions (as rosbags' store has them; a test compares) of the
+    message types this package writes and of the types inside them."""
+    from rosbags.interfaces import Nodetype
+
+    base, name, seq = Nodetype.BASE, Nodetype.NAME, Nodetype.SEQUENCE
+
+    def f64s(field: str) -> tuple[str, Any]:
+        return (field, (seq, ((base, ('float64', 0)), 0)))
+
+    def text(field: str) -> tuple[str, Any]:
+        return (field, (base, ('string', 0)))
+    header = ('header', (name, 'std_msgs/msg/Header'))
+    return {
+        'std_msgs/msg/Header': ([], [('stamp', (name, 'builtin_interfaces/msg/Time')),
+                                     text('frame_id')]),
+        JOINT_STATE: ([], [header, ('name', (seq, ((base, ('string', 0)), 0))),
+                           f64s('position'), f64s('velocity'), f64s('effort')]),
+        'std_msgs/msg/MultiArrayDimension': ([], [text('label'), ('size', (base, ('uint32', 0))),
+                                                  ('stride', (base, ('uint32', 0)))]),
+        'std_msgs/msg/MultiArrayLayout': ([], [
+            ('dim', (seq, ((name, 'std_msgs/msg/MultiArrayDimension'), 0))),
+            ('data_offset', (base, ('uint32', 0)))]),
+        FLOAT64_ARRAY: ([], [('layout', (name, 'std_msgs/msg/MultiArrayLayout')), f64s('data')]),
+        UINT8: ([], [('data', (base, ('uint8', 0)))]),
+        FLOAT64: ([], [('data', (base, ('float64', 0)))]),
+        'diagnostic_msgs/msg/KeyValue': ([], [text('key'), text('value')]),
+        'diagnostic_msgs/msg/DiagnosticStatus': (
+            [('OK', 'byte', 0), ('WARN', 'byte', 1), ('ERROR', 'byte', 2), ('STALE', 'byte', 3)],
+            [('level', (base, ('byte', 0))), text('name'), text('message'), text('hardware_id'),
+             ('values', (seq, ((name, 'diagnostic_msgs/msg/KeyValue'), 0)))]),
+        DIAGNOSTIC_ARRAY: ([], [header, ('status', (
+            seq, ((name, 'diagnostic_msgs/msg/DiagnosticStatus'), 0)))]),
+        CLOCK: ([], [('clock', (name, 'builtin_interfaces/msg/Time'))]),
+    }
+
+
+@lru_cache(maxsize=1)
+def message_store() -> Typestore:
+    """A typestore of the message types this package writes alone (:func:`_own_fielddefs`,
+    Jazzy's definitions, so the same bytes, schemas and type hashes as :func:`typestore`):
+    built in ≈ 5 ms, where the whole Jazzy store takes 0.15–0.35 s to import (its module
+    imports every earlier distribution's); the messages here go through it."""
+    from rosbags.typesys.store import Typestore
+    from rosbags.typesys.stores import empty
+
+    store = Typestore(empty)
+    store.register({k: v for k, v in _own_fielddefs().items() if k not in store.fielddefs})
+    return store
+
+
+def store_for(msgtype: str) -> Typestore:
+    """:func:`message_store` for the types it has, else the whole :func:`typestore`."""
+    store = message_store()
+    return store if msgtype in store.fielddefs else typestore()
+
+
 # =========================================================================== messages
 
 
 def _stamp(stamp_ns: int) -> Any:
-    t = typestore().types['builtin_interfaces/msg/Time']
+    t = message_store().types['builtin_interfaces/msg/Time']
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     return t(sec=sec, nanosec=nsec)
 
 
 def _header(stamp_ns: int, frame_id: str = '') -> Any:
-    return typestore().types['std_msgs/msg/Header'](stamp=_stamp(stamp_ns), frame_id=frame_id)
+    return message_store().types['std_msgs/msg/Header'](stamp=_stamp(stamp_ns), frame_id=frame_id)
 
 
 def stamp_ns_of(msg: Any) -> int:
@@ -134,17 +191,17 @@ def stamp_ns_of(msg: Any) -> int:
 
 
 def serialize(msg: Any) -> bytes:
-    return bytes(typestore().serialize_cdr(msg, msg.__msgtype__))
+    return bytes(store_for(msg.__msgtype__).serialize_cdr(msg, msg.__msgtype__))
 
 
 def deserialize(data: bytes | memoryview, msgtype: str) -> Any:
-    return typestore().deserialize_cdr(data, msgtype)
+    return store_for(msgtype).deserialize_cdr(data, msgtype)
 
 
 def joint_state(stamp_ns: int, names: Sequence[str], *, position: ArrayLike = (),
                 velocity: ArrayLike = (), effort: ArrayLike = ()) -> bytes:
     """A serialised sensor_msgs/JointState."""
-    cls = typestore().types[JOINT_STATE]
+    cls = message_store().types[JOINT_STATE]
     return serialize(cls(
         header=_header(stamp_ns), name=list(names),
         position=np.asarray(position, dtype=np.float64).reshape(-1),
@@ -153,16 +210,16 @@ def joint_state(stamp_ns: int, names: Sequence[str], *, position: ArrayLike = ()
 
 
 def uint8(value: int) -> bytes:
-    return serialize(typestore().types[UINT8](data=int(value)))
+    return serialize(message_store().types[UINT8](data=int(value)))
 
 
 def float64(value: float) -> bytes:
-    return serialize(typestore().types[FLOAT64](data=float(value)))
+    return serialize(message_store().types[FLOAT64](data=float(value)))
 
 
 def covariance_array(P: np.ndarray) -> bytes:
     """std_msgs/Float64MultiArray of P, row-major, dims labelled ``rows``, ``cols``."""
-    types = typestore().types
+    types = message_store().types
     dim = types['std_msgs/msg/MultiArrayDimension']
     n_rows, n_cols = P.shape
     layout = types['std_msgs/msg/MultiArrayLayout'](
@@ -176,7 +233,7 @@ def covariance_array(P: np.ndarray) -> bytes:
 def zone_probabilities_array(p: ArrayLike) -> bytes:
     """std_msgs/Float64MultiArray of ``~/zone_probabilities``: (p(up), p(memory), p(down)),
     one dim labelled ``zone`` of size 3, as the live node publishes it."""
-    types = typestore().types
+    types = message_store().types
     dim = types['std_msgs/msg/MultiArrayDimension']
     data = np.ascontiguousarray(p, dtype=np.float64).reshape(-1)
     if data.shape != (3,):
@@ -190,7 +247,7 @@ def zone_probabilities_array(p: ArrayLike) -> bytes:
 def diagnostic_array(stamp_ns: int, statuses: Sequence[tuple[int, str, str, str, Mapping[str, str]]]
                      ) -> bytes:
     """diagnostic_msgs/DiagnosticArray of ``(level, name, message, hardware_id, values)``."""
-    types = typestore().types
+    types = message_store().types
     status = types['diagnostic_msgs/msg/DiagnosticStatus']
     kv = types['diagnostic_msgs/msg/KeyValue']
     return serialize(types[DIAGNOSTIC_ARRAY](header=_header(stamp_ns), status=[
@@ -200,7 +257,7 @@ def diagnostic_array(stamp_ns: int, statuses: Sequence[tuple[int, str, str, str,
 
 
 def clock(stamp_ns: int) -> bytes:
-    return serialize(typestore().types[CLOCK](clock=_stamp(stamp_ns)))
+    return serialize(message_store().types[CLOCK](clock=_stamp(stamp_ns)))
 
 
 class JointReading(NamedTuple):
@@ -1591,7 +1648,7 @@ class BagWriter:
         assert self._writer is not None, 'BagWriter not open'
         if topic in self._conns:
             return
-        self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore())
+        self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=store_for(msgtype))
 
     def write(self, topic: str, log_ns: int, data: bytes) -> None:
         assert self._writer is not None, 'BagWriter not open'

@@ -95,6 +95,27 @@ def test_messages_round_trip_through_cdr() -> None:
     assert bags.deserialize(bags.float64(0.25), bags.FLOAT64).data == 0.25
 
 
+
+@pytest.mark.parametrize('msgtype', [bags.JOINT_STATE, bags.UINT8, bags.FLOAT64, bags.FLOAT64_ARRAY,
+                                     bags.DIAGNOSTIC_ARRAY, bags.CLOCK])
+def test_message_store_is_jazzys_for_the_types_written(msgtype: str) -> None:
+    own, jazzy = bags.message_store(), bags.typestore()
+    assert bags.store_for(msgtype) is own
+    # the type and everything in it: definitions, schema text, type hash
+    for name in own.fielddefs:
+        assert own.fielddefs[name] == jazzy.fielddefs[name], name
+    assert own.generate_msgdef(msgtype, ros_version=2) == jazzy.generate_msgdef(msgtype, ros_version=2)
+    assert own.hash_rihs01(msgtype) == jazzy.hash_rihs01(msgtype)
+    # the bytes of a message of every type, serialised by Jazzy's store
+    samples = {bags.JOINT_STATE: bags.joint_state(BASE + 9, ['a'], position=[0.5], effort=[1.0]),
+               bags.UINT8: bags.uint8(2), bags.FLOAT64: bags.float64(-0.75),
+               bags.FLOAT64_ARRAY: bags.covariance_array(np.arange(4.0).reshape(2, 2)),
+               bags.DIAGNOSTIC_ARRAY: bags.diagnostic_array(BASE + 3, [(1, 'n', 'm', 'h', {'k': 'v'})]),
+               bags.CLOCK: bags.clock(BASE + 11)}
+    data = samples[msgtype]
+    assert bytes(jazzy.serialize_cdr(jazzy.deserialize_cdr(data, msgtype), msgtype)) == data
+    assert bags.store_for('geometry_msgs/msg/Twist') is jazzy
+
 # --------------------------------------------------------------------------- writing
 
 
