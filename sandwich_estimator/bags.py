@@ -1014,7 +1014,9 @@ def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
             a += 9 + rl
         if a != b:
             raise _FastReadUnsupported('records do not tile the chunk')
-    mine = np.isin(owner, np.fromiter(ids, dtype=np.int64))
+    mine = np.zeros(owner.shape, dtype=bool)      # np.isin, without its np.unique (numpy.ma)
+    for cid in ids:
+        mine |= owner == cid
     off, rlen = off[mine], rlen[mine]
     logs = _u64(raw, off + 15).astype(np.int64) if off.size else np.zeros(0, dtype=np.int64)
     keep = (logs >= start) & (logs <= end)    # as rosbags: [message_start_time, end + 1)
@@ -2306,7 +2308,6 @@ class _EstimateRows:
                  probabilities: Collection[str] = (), smoothed: Collection[str] = ()) -> None:
         n = model.n
         names = model.state_names
-        rng = np.random.default_rng(12345)
         stamp = BASE_STAMP_NS + 987_654_321
         state = cdr.joint_state_template(joint_state(0, names, position=np.zeros(n)))
         inn = cdr.joint_state_template(joint_state(0, INNOVATION_NAMES, position=[0.0, 0.0]))
@@ -2316,8 +2317,10 @@ class _EstimateRows:
         back = cdr.PayloadTemplate(float64(0.0), {'data': (4, '<f8', 1)})
         prob0 = zone_probabilities_array(np.zeros(3))
         prob = cdr.PayloadTemplate(prob0, {'data': (len(prob0) - 24, '<f8', 3)})
-        # each template against its serialiser (values that fill every byte)
-        x, P = rng.normal(size=n), rng.normal(size=(n, n))
+        # each template against its serialiser (values that fill every byte: square roots of
+        # either sign; numpy.random would cost ≈ 35 ms to import)
+        vals = np.sqrt(np.arange(2.0, 2 + n + n * n)) * np.where(np.arange(n + n * n) % 2, -1.0, 1.0)
+        x, P = vals[:n], vals[n:].reshape(n, n)
 
         def fill_js(tpl: cdr.PayloadTemplate) -> Callable[[np.ndarray, Any], None]:
             def fill(row: np.ndarray, v: Any) -> None:

@@ -305,7 +305,7 @@ class JointStateParser:
         other: dict[tuple[str, ...], int] = {}
         starts = starts.astype(np.int64, copy=False)
         lengths = lengths.astype(np.int64, copy=False)
-        for length in np.unique(lengths).tolist():
+        for length in sorted(set(lengths.tolist())):     # np.unique: numpy.ma's import
             sel = np.flatnonzero(lengths == length)
             rows = gather(buf, starts[sel], length)
             todo = np.arange(sel.shape[0])

@@ -24,10 +24,8 @@ import numpy as np
 from . import bags, topics
 from .cli import command
 from .errors import BagError, ConfigError
-from .filters import PRACTICAL, FilterConfig
+from .filters import PRACTICAL, SMOOTHABLE, FilterConfig
 from .model import SandwichModel, load_model
-from .particle import ParticleConfig
-from .smoother import SMOOTHABLE
 
 #: DESIGN §2's ratios (seeds 0–4, mean over runs) for the scenario of each shipped bag
 DESIGN_RATIOS: dict[str, dict[str, float]] = {
@@ -259,8 +257,11 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.particles is not None and args.particles < 2:
         msg = f'--particles: expected an integer ≥ 2, found {args.particles}'
         raise ConfigError(msg)
-    cfg = (ParticleConfig(Q=q or None, R=r or None, particles=args.particles)
-           if args.particles is not None else FilterConfig(Q=q or None, R=r or None))
+    cfg = FilterConfig(Q=q or None, R=r or None)
+    if args.particles is not None:
+        from .particle import ParticleConfig     # (with the imm and mkf_aug modules: ≈ 25 ms)
+
+        cfg = ParticleConfig(Q=q or None, R=r or None, particles=args.particles)
     try:
         cfg.resolve(model)
     except ConfigError as err:

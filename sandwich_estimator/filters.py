@@ -471,6 +471,9 @@ ESTIMATORS['pf'] = _lazy_factory('particle', 'make_pf')
 #: estimators that see only u and y (not the oracle), usable live
 PRACTICAL = ('mkf', 'mkf_paper', 'kf', 'mkf_aug', 'imm')
 
+#: the filters with a fixed-interval smoother (:mod:`.smoother`; ``pf`` has none)
+SMOOTHABLE = ('mkf', 'mkf_paper', 'kf', 'mkf_aug', 'imm')
+
 
 def make_estimator(name: str, model: SandwichModel, config: FilterConfig | None = None) -> Estimator:
     """An estimator by name (``mkf``, ``mkf_paper``, ``kf``, ``oracle``)."""

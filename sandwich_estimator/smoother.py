@@ -50,12 +50,9 @@ import numpy as np
 
 from .augmented import AugmentedConfig, AugmentedMKF
 from .errors import ConfigError
-from .filters import FilterConfig, RunResult, StepResult, SwitchedKalmanFilter
+from .filters import SMOOTHABLE, FilterConfig, RunResult, StepResult, SwitchedKalmanFilter
 from .imm import IMMEstimator
 from .model import ZONE_DOWN, ZONE_UP, SandwichModel
-
-#: the filters with a smoother (``pf`` has none)
-SMOOTHABLE = ('mkf', 'mkf_paper', 'kf', 'mkf_aug', 'imm')
 
 
 def rts(x_post: np.ndarray, P_post: np.ndarray, x_pred: np.ndarray, P_pred: np.ndarray,
