@@ -345,12 +345,21 @@ def _step_source(spec: KernelSpec, mode: str) -> str:
     return 'def step(self, u, y, truth=None):\n' + '\n'.join(g.lines) + '\n'
 
 
+def run_row(n: int) -> int:
+    """Values per row the generated ``run`` packs: x̂ (n), P's upper triangle row by row
+    (n (n + 1) / 2), zone, v̂, ν, S, updated."""
+    return n + n * (n + 1) // 2 + 5
+
+
 def _run_source(spec: KernelSpec, mode: str) -> str:
-    """Source of ``run(s, op, vp, U, Y, TZ, TV, mv)``: the step in a loop, rows packed into mv."""
+    """Source of ``run(s, op, vp, U, Y, TZ, TV, mv)``: the step in a loop, rows
+    (:func:`run_row`) packed into mv.  Each branch of the prediction packs the posterior
+    (still in the state names) and then moves the prior into them, one assignment each: no
+    tuples built per step (≈ 15 % of the loop's time)."""
     g = _Gen(spec, mode)
     n = spec.n
     names = g.state_names()
-    row = n + n * n + 5
+    width = 8 * run_row(n)
     g.emit(f'({", ".join(names)},) = s')
     g.emit('for k in range(len(U)):')
     g.ind += 1
@@ -365,13 +374,14 @@ def _run_source(spec: KernelSpec, mode: str) -> str:
         g.update('do')
     else:
         g.update('have')
-    g.emit(f'post = ({", ".join([f"x{i}" for i in range(n)] + g.full_P())},)')
 
     def tail() -> None:
-        g.emit(f'({", ".join(names)},) = ({", ".join("n" + nm for nm in names)},)')
+        g.emit(f'pack(mv, k*{width}, {", ".join(names)}, float(zone), v, nu, S, '
+               '1.0 if upd else 0.0)')
+        for nm in names:
+            g.emit(f'{nm} = n{nm}')
 
     g.zone_and_predict(tail)
-    g.emit(f'pack(mv, k*{8 * row}, *post, float(zone), v, nu, S, 1.0 if upd else 0.0)')
     g.emit('op = o')
     g.emit('vp = v')
     g.ind -= 1
@@ -443,7 +453,7 @@ class ScalarKernel:
         """``run(s, op, vp, U, Y, TZ, TV, mv)``: the step over lists, rows packed into ``mv``."""
         if self._run is None:
             n = self.spec.n
-            self._run = _compile(self.run_source, 'run', f'<{n + n * n + 5}d')
+            self._run = _compile(self.run_source, 'run', f'<{run_row(n)}d')
         return self._run
 
     def o_of(self, x: Any) -> float:
@@ -1025,15 +1035,18 @@ def run_sequence(spec: KernelSpec, mode: str, x: np.ndarray, P: np.ndarray, o_pr
             backend = 'numba' if cheap else 'numba-generic'
     if backend == 'scalar':
         kern = scalar or ScalarKernel(spec, mode)
-        rows = np.empty((N, n + n * n + 5))
+        rows = np.empty((N, run_row(n)))
         s, op, vp = kern.run_loop(kern.pack_state(x, P), float(o_prev), float(v_prev),
                                   u.tolist(), y.tolist(), tz.tolist(), tv.tolist(),
                                   rows.data.cast('B'))
+        t = n + n * (n + 1) // 2                       # P's upper triangle: rows[:, n:t]
+        iu, ju = np.triu_indices(n)
+        Pk = np.empty((N, n, n))
+        Pk[:, iu, ju] = rows[:, n:t]
+        Pk[:, ju, iu] = rows[:, n:t]                   # P symmetric, as the step keeps it
         res = RunResult(
-            x=rows[:, :n], P=rows[:, n:n + n * n].reshape(N, n, n),
-            zone=rows[:, n + n * n].astype(np.int64), v=rows[:, n + n * n + 1],
-            innovation=rows[:, n + n * n + 2], innovation_var=rows[:, n + n * n + 3],
-            updated=rows[:, n + n * n + 4] != 0.0)
+            x=rows[:, :n], P=Pk, zone=rows[:, t].astype(np.int64), v=rows[:, t + 1],
+            innovation=rows[:, t + 2], innovation_var=rows[:, t + 3], updated=rows[:, t + 4] != 0.0)
         return SequenceOut(res, kern.state_x(s), kern.state_P(s), op, vp)
     loop: Callable[..., tuple[float, float]] | None
     if backend in ('numba', 'numba-generic'):
