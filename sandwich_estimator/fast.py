@@ -361,14 +361,12 @@ def _run_source(spec: KernelSpec, mode: str) -> str:
     names = g.state_names()
     width = 8 * run_row(n)
     g.emit(f'({", ".join(names)},) = s')
-    g.emit('for k in range(len(U)):')
-    g.ind += 1
-    g.emit('u = U[k]')
-    g.emit('y = Y[k]')
-    g.emit('have = y - y == 0.0')
     if mode == 'oracle':
-        g.emit('zone = TZ[k]')
-        g.emit('tvp = TV[k]')
+        g.emit('for k, u, y, zone, tvp in zip(range(len(U)), U, Y, TZ, TV):')
+    else:
+        g.emit('for k, u, y in zip(range(len(U)), U, Y):')
+    g.ind += 1
+    g.emit('have = y - y == 0.0')
     if mode == 'mkf_paper':
         g.gate()
         g.update('do')
