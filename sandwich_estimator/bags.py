@@ -2,7 +2,9 @@
 
 What lives here, each a plain function the command line (:mod:`.cli_bags`) only calls:
 
-- messages: the DESIGN §5 types built and parsed with the rosbags Jazzy typestore;
+- messages: the DESIGN §5 types built and parsed with rosbags: the Jazzy definitions of the
+  types written here alone (:func:`message_store`), other types through the whole Jazzy
+  typestore (:func:`typestore`);
 - reading: ``joint_states`` into numpy arrays (the joint picked by name, malformed
   messages counted with a reason), streamed in blocks by :class:`JointStream` (MCAP
   chunks read directly where their indexes vouch for every message, the CDR parsed in
@@ -2571,7 +2573,7 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
 
     try:
         blocks = stream_in.blocks()
-        # the first block goes to the pipelines before the output is set up (the typestore,
+        # the first block goes to the pipelines before the output is set up (the message store,
         # the templates): with a pipeline process both go on at once
         first_block = next(blocks, None)
         early = feed(first_block) if first_block is not None else []

@@ -259,7 +259,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         raise ConfigError(msg)
     cfg = FilterConfig(Q=q or None, R=r or None)
     if args.particles is not None:
-        from .particle import ParticleConfig     # (with the imm and mkf_aug modules: ≈ 25 ms)
+        # imported only here: with the imm and mkf_aug modules ≈ 25 ms of start-up
+        from .particle import ParticleConfig
 
         cfg = ParticleConfig(Q=q or None, R=r or None, particles=args.particles)
     try:

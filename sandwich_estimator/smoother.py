@@ -50,7 +50,13 @@ import numpy as np
 
 from .augmented import AugmentedConfig, AugmentedMKF
 from .errors import ConfigError
-from .filters import SMOOTHABLE, FilterConfig, RunResult, StepResult, SwitchedKalmanFilter
+from .filters import (
+    SMOOTHABLE,
+    FilterConfig,
+    RunResult,
+    StepResult,
+    SwitchedKalmanFilter,
+)
 from .imm import IMMEstimator
 from .model import ZONE_DOWN, ZONE_UP, SandwichModel
 
