@@ -7,6 +7,8 @@ import contextlib
 import io
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,24 @@ def _metadata(path: Path) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- make-bags
+
+
+@pytest.mark.parametrize(('argv', 'loaded'), [
+    (['estimate'], {'sandwich_estimator.cli_bags'}),
+    (['recover'], {'sandwich_estimator.cli_recover'}),
+    (['--help'], set(cli.COMMAND_MODULES)),
+    (['no-such-command'], set(cli.COMMAND_MODULES)),
+])
+def test_only_the_subcommands_module_is_imported(argv: list[str], loaded: set[str]) -> None:
+    code = ('import sys; from sandwich_estimator import cli; cli._load_commands(sys.argv[1:]); '
+            'print(sorted(m for m in cli.COMMAND_MODULES if m in sys.modules))')
+    out = subprocess.run([sys.executable, '-c', code, *argv], capture_output=True, text=True,
+                         check=True, cwd=REPO).stdout
+    assert out.strip() == str(sorted(loaded))
+    # and the table names every command the modules register
+    cli._load_commands()
+    named = {c for names in cli.COMMAND_MODULES.values() for c in names}
+    assert named <= set(cli.COMMANDS)
 
 
 def test_make_bags_regenerates_every_shipped_bag_with_identical_payloads(tmp_path: Path) -> None:
