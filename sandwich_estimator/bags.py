@@ -2,7 +2,9 @@
 
 What lives here, each a plain function the command line (:mod:`.cli_bags`) only calls:
 
-- messages: the DESIGN §5 types built and parsed with the rosbags Jazzy typestore;
+- messages: the DESIGN §5 types built and parsed with rosbags: the Jazzy definitions of the
+  types written here alone (:func:`message_store`), other types through the whole Jazzy
+  typestore (:func:`typestore`);
 - reading: ``joint_states`` into numpy arrays (the joint picked by name, malformed
   messages counted with a reason), streamed in blocks by :class:`JointStream` (MCAP
   chunks read directly where their indexes vouch for every message, the CDR parsed in
@@ -115,17 +117,74 @@ def typestore() -> Typestore:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+def _own_fielddefs() -> dict[str, Any]:
+    """ROS 2 Jazzy's field definitions (as rosbags' store has them; a test compares) of the
+    message types this package writes and of the types inside them."""
+    from rosbags.interfaces import Nodetype
+
+    base, name, seq = Nodetype.BASE, Nodetype.NAME, Nodetype.SEQUENCE
+
+    def f64s(field: str) -> tuple[str, Any]:
+        return (field, (seq, ((base, ('float64', 0)), 0)))
+
+    def text(field: str) -> tuple[str, Any]:
+        return (field, (base, ('string', 0)))
+    header = ('header', (name, 'std_msgs/msg/Header'))
+    return {
+        'std_msgs/msg/Header': ([], [('stamp', (name, 'builtin_interfaces/msg/Time')),
+                                     text('frame_id')]),
+        JOINT_STATE: ([], [header, ('name', (seq, ((base, ('string', 0)), 0))),
+                           f64s('position'), f64s('velocity'), f64s('effort')]),
+        'std_msgs/msg/MultiArrayDimension': ([], [text('label'), ('size', (base, ('uint32', 0))),
+                                                  ('stride', (base, ('uint32', 0)))]),
+        'std_msgs/msg/MultiArrayLayout': ([], [
+            ('dim', (seq, ((name, 'std_msgs/msg/MultiArrayDimension'), 0))),
+            ('data_offset', (base, ('uint32', 0)))]),
+        FLOAT64_ARRAY: ([], [('layout', (name, 'std_msgs/msg/MultiArrayLayout')), f64s('data')]),
+        UINT8: ([], [('data', (base, ('uint8', 0)))]),
+        FLOAT64: ([], [('data', (base, ('float64', 0)))]),
+        'diagnostic_msgs/msg/KeyValue': ([], [text('key'), text('value')]),
+        'diagnostic_msgs/msg/DiagnosticStatus': (
+            [('OK', 'byte', 0), ('WARN', 'byte', 1), ('ERROR', 'byte', 2), ('STALE', 'byte', 3)],
+            [('level', (base, ('byte', 0))), text('name'), text('message'), text('hardware_id'),
+             ('values', (seq, ((name, 'diagnostic_msgs/msg/KeyValue'), 0)))]),
+        DIAGNOSTIC_ARRAY: ([], [header, ('status', (
+            seq, ((name, 'diagnostic_msgs/msg/DiagnosticStatus'), 0)))]),
+        CLOCK: ([], [('clock', (name, 'builtin_interfaces/msg/Time'))]),
+    }
+
+
+@lru_cache(maxsize=1)
+def message_store() -> Typestore:
+    """A typestore of the message types this package writes alone (:func:`_own_fielddefs`,
+    Jazzy's definitions, so the same bytes, schemas and type hashes as :func:`typestore`):
+    built in ≈ 5 ms, where the whole Jazzy store takes 0.15–0.35 s to import (its module
+    imports every earlier distribution's); the messages here go through it."""
+    from rosbags.typesys.store import Typestore
+    from rosbags.typesys.stores import empty
+
+    store = Typestore(empty)
+    store.register({k: v for k, v in _own_fielddefs().items() if k not in store.fielddefs})
+    return store
+
+
+def store_for(msgtype: str) -> Typestore:
+    """:func:`message_store` for the types it has, else the whole :func:`typestore`."""
+    store = message_store()
+    return store if msgtype in store.fielddefs else typestore()
+
+
 # =========================================================================== messages
 
 
 def _stamp(stamp_ns: int) -> Any:
-    t = typestore().types['builtin_interfaces/msg/Time']
+    t = message_store().types['builtin_interfaces/msg/Time']
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     return t(sec=sec, nanosec=nsec)
 
 
 def _header(stamp_ns: int, frame_id: str = '') -> Any:
-    return typestore().types['std_msgs/msg/Header'](stamp=_stamp(stamp_ns), frame_id=frame_id)
+    return message_store().types['std_msgs/msg/Header'](stamp=_stamp(stamp_ns), frame_id=frame_id)
 
 
 def stamp_ns_of(msg: Any) -> int:
@@ -134,17 +193,17 @@ def stamp_ns_of(msg: Any) -> int:
 
 
 def serialize(msg: Any) -> bytes:
-    return bytes(typestore().serialize_cdr(msg, msg.__msgtype__))
+    return bytes(store_for(msg.__msgtype__).serialize_cdr(msg, msg.__msgtype__))
 
 
 def deserialize(data: bytes | memoryview, msgtype: str) -> Any:
-    return typestore().deserialize_cdr(data, msgtype)
+    return store_for(msgtype).deserialize_cdr(data, msgtype)
 
 
 def joint_state(stamp_ns: int, names: Sequence[str], *, position: ArrayLike = (),
                 velocity: ArrayLike = (), effort: ArrayLike = ()) -> bytes:
     """A serialised sensor_msgs/JointState."""
-    cls = typestore().types[JOINT_STATE]
+    cls = message_store().types[JOINT_STATE]
     return serialize(cls(
         header=_header(stamp_ns), name=list(names),
         position=np.asarray(position, dtype=np.float64).reshape(-1),
@@ -153,16 +212,16 @@ def joint_state(stamp_ns: int, names: Sequence[str], *, position: ArrayLike = ()
 
 
 def uint8(value: int) -> bytes:
-    return serialize(typestore().types[UINT8](data=int(value)))
+    return serialize(message_store().types[UINT8](data=int(value)))
 
 
 def float64(value: float) -> bytes:
-    return serialize(typestore().types[FLOAT64](data=float(value)))
+    return serialize(message_store().types[FLOAT64](data=float(value)))
 
 
 def covariance_array(P: np.ndarray) -> bytes:
     """std_msgs/Float64MultiArray of P, row-major, dims labelled ``rows``, ``cols``."""
-    types = typestore().types
+    types = message_store().types
     dim = types['std_msgs/msg/MultiArrayDimension']
     n_rows, n_cols = P.shape
     layout = types['std_msgs/msg/MultiArrayLayout'](
@@ -176,7 +235,7 @@ def covariance_array(P: np.ndarray) -> bytes:
 def zone_probabilities_array(p: ArrayLike) -> bytes:
     """std_msgs/Float64MultiArray of ``~/zone_probabilities``: (p(up), p(memory), p(down)),
     one dim labelled ``zone`` of size 3, as the live node publishes it."""
-    types = typestore().types
+    types = message_store().types
     dim = types['std_msgs/msg/MultiArrayDimension']
     data = np.ascontiguousarray(p, dtype=np.float64).reshape(-1)
     if data.shape != (3,):
@@ -190,7 +249,7 @@ def zone_probabilities_array(p: ArrayLike) -> bytes:
 def diagnostic_array(stamp_ns: int, statuses: Sequence[tuple[int, str, str, str, Mapping[str, str]]]
                      ) -> bytes:
     """diagnostic_msgs/DiagnosticArray of ``(level, name, message, hardware_id, values)``."""
-    types = typestore().types
+    types = message_store().types
     status = types['diagnostic_msgs/msg/DiagnosticStatus']
     kv = types['diagnostic_msgs/msg/KeyValue']
     return serialize(types[DIAGNOSTIC_ARRAY](header=_header(stamp_ns), status=[
@@ -200,7 +259,7 @@ def diagnostic_array(stamp_ns: int, statuses: Sequence[tuple[int, str, str, str,
 
 
 def clock(stamp_ns: int) -> bytes:
-    return serialize(typestore().types[CLOCK](clock=_stamp(stamp_ns)))
+    return serialize(message_store().types[CLOCK](clock=_stamp(stamp_ns)))
 
 
 class JointReading(NamedTuple):
@@ -957,7 +1016,9 @@ def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
             a += 9 + rl
         if a != b:
             raise _FastReadUnsupported('records do not tile the chunk')
-    mine = np.isin(owner, np.fromiter(ids, dtype=np.int64))
+    mine = np.zeros(owner.shape, dtype=bool)      # np.isin, without its np.unique (numpy.ma)
+    for cid in ids:
+        mine |= owner == cid
     off, rlen = off[mine], rlen[mine]
     logs = _u64(raw, off + 15).astype(np.int64) if off.size else np.zeros(0, dtype=np.int64)
     keep = (logs >= start) & (logs <= end)    # as rosbags: [message_start_time, end + 1)
@@ -1591,7 +1652,7 @@ class BagWriter:
         assert self._writer is not None, 'BagWriter not open'
         if topic in self._conns:
             return
-        self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore())
+        self._conns[topic] = self._writer.add_connection(topic, msgtype, typestore=store_for(msgtype))
 
     def write(self, topic: str, log_ns: int, data: bytes) -> None:
         assert self._writer is not None, 'BagWriter not open'
@@ -2249,7 +2310,6 @@ class _EstimateRows:
                  probabilities: Collection[str] = (), smoothed: Collection[str] = ()) -> None:
         n = model.n
         names = model.state_names
-        rng = np.random.default_rng(12345)
         stamp = BASE_STAMP_NS + 987_654_321
         state = cdr.joint_state_template(joint_state(0, names, position=np.zeros(n)))
         inn = cdr.joint_state_template(joint_state(0, INNOVATION_NAMES, position=[0.0, 0.0]))
@@ -2259,8 +2319,10 @@ class _EstimateRows:
         back = cdr.PayloadTemplate(float64(0.0), {'data': (4, '<f8', 1)})
         prob0 = zone_probabilities_array(np.zeros(3))
         prob = cdr.PayloadTemplate(prob0, {'data': (len(prob0) - 24, '<f8', 3)})
-        # each template against its serialiser (values that fill every byte)
-        x, P = rng.normal(size=n), rng.normal(size=(n, n))
+        # each template against its serialiser (values that fill every byte: square roots of
+        # either sign; numpy.random would cost ≈ 35 ms to import)
+        vals = np.sqrt(np.arange(2.0, 2 + n + n * n)) * np.where(np.arange(n + n * n) % 2, -1.0, 1.0)
+        x, P = vals[:n], vals[n:].reshape(n, n)
 
         def fill_js(tpl: cdr.PayloadTemplate) -> Callable[[np.ndarray, Any], None]:
             def fill(row: np.ndarray, v: Any) -> None:
@@ -2511,7 +2573,7 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
 
     try:
         blocks = stream_in.blocks()
-        # the first block goes to the pipelines before the output is set up (the typestore,
+        # the first block goes to the pipelines before the output is set up (the message store,
         # the templates): with a pipeline process both go on at once
         first_block = next(blocks, None)
         early = feed(first_block) if first_block is not None else []
