@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
 import subprocess
@@ -17,17 +15,11 @@ import pytest
 import yaml
 
 from sandwich_estimator import bags, cli, cli_bags
+from _cli import run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / 'bags'
 FILTERS = ('mkf_paper', 'mkf', 'kf')
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def _metadata(path: Path) -> dict[str, Any]:

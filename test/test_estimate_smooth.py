@@ -9,8 +9,6 @@ No rclpy here except the one byte-level comparison with the live node's message
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 from pathlib import Path
@@ -22,25 +20,19 @@ import yaml
 from test_fastbag import all_messages, metadata
 from test_robust_core import _nis_figures
 
-from sandwich_estimator import bags, cli, cli_bags, topics
+from sandwich_estimator import bags, cli_bags, topics
 from sandwich_estimator.errors import ConfigError
 from sandwich_estimator.filters import FilterConfig
 from sandwich_estimator.model import load_model
 from sandwich_estimator.particle import ParticleConfig
 from sandwich_estimator.pipeline import EstimationPipeline, PipelineConfig
 from sandwich_estimator.smoother import SMOOTHABLE, Trace, smooth
+from _cli import run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / 'bags'
 T_NS = 20_000_000
 BASE = bags.BASE_STAMP_NS
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def _experiment(tmp_path: Path, samples: int, name: str = 'xaxis_square_sine') -> Path:

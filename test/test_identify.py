@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import sandwich_estimator
-from sandwich_estimator import bags, cli
+from sandwich_estimator import bags
 from sandwich_estimator import identify as ident_mod
 from sandwich_estimator.errors import ConfigError, SandwichError
 from sandwich_estimator.identify import (
@@ -42,6 +42,7 @@ from sandwich_estimator.identify import (
 )
 from sandwich_estimator.model import backlash_step, excitation_input, load_model
 from sandwich_estimator.plant import simulate, simulate_noise_free
+from _cli import run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / 'bags'
@@ -49,13 +50,6 @@ MODELS = Path(sandwich_estimator.__file__).resolve().parent / 'models'
 FURTHER = ('motor1_load3', 'motor3_load2')
 #: the further models' noise levels: their files' own (middle) and 1/100 Q, 1/10 R (low)
 LEVELS = {'low': (1e-2, 1e-1), 'mid': (1.0, 1.0)}
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def all_models() -> list[Any]:

@@ -11,8 +11,6 @@ process collects ``/joint_states`` itself: what was published.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import signal
 import time
 from collections.abc import Iterator
@@ -24,7 +22,7 @@ import pytest
 import yaml
 from sensor_msgs.msg import JointState
 
-from sandwich_estimator import bags, cli
+from sandwich_estimator import bags
 from sandwich_estimator.testing.harness import (
     Harness,
     NodeProcess,
@@ -33,6 +31,7 @@ from sandwich_estimator.testing.harness import (
     python_module_cmd,
     reliable_qos,
 )
+from _cli import run
 
 pytestmark = pytest.mark.ros
 
@@ -42,13 +41,6 @@ CHUNK_PERIOD = 0.3                  #: s between the recorders' chunks
 MIN_CHUNKS = 4                      #: whole chunks on disk before the recorders are stopped
 TOPICS = ['/joint_states', '/truth/state', '/truth/zone', '/truth/backlash_output']
 WAYS = ('kill', 'term', 'int')
-
-
-def run(argv: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = cli.main(argv)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def partial_file(out: Path) -> Path | None:
