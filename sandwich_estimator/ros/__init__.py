@@ -109,11 +109,17 @@ def flush_publishers(node: Any, timeout_sec: float = 0.5) -> bool:
     return acked
 
 
-def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int:
+def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
+             done: Callable[[Any], Callable[[], bool] | None] | None = None,
+             after_spin: Callable[[Any], None] | None = None, flush: bool = True) -> int:
     """The ``main()`` of a node: build it, spin until SIGINT/SIGTERM, shut down; the exit code.
 
     A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
-    line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.
+    line and gives 2; SIGINT or SIGTERM, even during start-up, give 0.  ``done(node)``: a
+    condition that also ends the spin (:func:`spin_until_signal`), or None; ``after_spin
+    (node)``: called once the spin ended without an exception; ``flush``: wait for the
+    node's publishers' last messages to be acknowledged (:func:`flush_publishers`) before
+    the node is destroyed.
     """
     import sys
 
@@ -132,11 +138,14 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None) -> int
             rclpy.try_shutdown()
             return 2
         try:
-            spin_until_signal(node, pending)
+            spin_until_signal(node, pending, done=None if done is None else done(node))
+            if after_spin is not None:
+                after_spin(node)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
-            flush_publishers(node)          # the last messages reach every subscriber
+            if flush:
+                flush_publishers(node)      # the last messages reach every subscriber
             node.destroy_node()
             rclpy.try_shutdown()
     return 0

@@ -42,19 +42,16 @@ import threading
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidHandle
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 
 from .. import bags
 from ..errors import BagError, ConfigError, SandwichError
 from ..model import load_model
-from . import signals_noted, spin_until_signal
+from . import run_node
 from .replay_node import message_class
 
 #: messages a callback takes beyond the one it was called with
@@ -276,24 +273,13 @@ def main(args: list[str] | None = None) -> int:
     Either signal takes what has arrived, finishes the bag and gives 0, as does one during
     start-up; a start-up error the user can fix prints one ``ERROR: ...`` line and gives 2.
     """
-    with signals_noted() as pending:        # see there: a signal ends it between callbacks
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            node = RecorderNode()
-        except SandwichError as err:
-            print(f'ERROR: {err}', file=sys.stderr)
-            rclpy.try_shutdown()
-            return 2
-        try:
-            spin_until_signal(node, pending, done=node.finished.is_set)
-            if node.context.ok() and not node.finished.is_set():
-                node.take_all_waiting()
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            node.destroy_node()             # finishes the bag
-            rclpy.try_shutdown()
-    return 0
+    def take_rest(node: RecorderNode) -> None:
+        if node.context.ok() and not node.finished.is_set():
+            node.take_all_waiting()
+
+    # destroy_node finishes the bag; the recorder has no topics of its own to flush
+    return run_node(RecorderNode, args, done=lambda node: node.finished.is_set,
+                    after_spin=take_rest, flush=False)
 
 
 if __name__ == '__main__':

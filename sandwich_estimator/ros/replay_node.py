@@ -32,23 +32,21 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 
 from .. import bags
 from ..errors import ConfigError, SandwichError
-from . import flush_publishers, signals_noted, spin_until_signal
+from . import run_node
 
 
 class Record(NamedTuple):
@@ -267,24 +265,12 @@ def main(args: list[str] | None = None) -> int:
     Either signal gives 0, even during start-up; a start-up error the user can fix prints
     one ``ERROR: ...`` line and gives 2.
     """
-    with signals_noted() as pending:        # see there: a signal ends it between callbacks
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            node = ReplayNode()
-        except SandwichError as err:
-            print(f'ERROR: {err}', file=sys.stderr)
-            rclpy.try_shutdown()
-            return 2
-        try:
-            until_done = node.exit_when_done and (not node.loop or node.play_count > 0)
-            spin_until_signal(node, pending, done=node.finished.is_set if until_done else None)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        finally:
-            flush_publishers(node)          # the last messages reach every subscriber
-            node.destroy_node()
-            rclpy.try_shutdown()
-    return 0
+    def until_done(node: ReplayNode) -> Callable[[], bool] | None:
+        if node.exit_when_done and (not node.loop or node.play_count > 0):
+            return node.finished.is_set
+        return None
+
+    return run_node(ReplayNode, args, done=until_done)
 
 
 if __name__ == '__main__':
