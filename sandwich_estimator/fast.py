@@ -187,6 +187,14 @@ class _Gen:
         self.emit('    do = False')
         self.ind -= 1
 
+    def measurement(self) -> None:
+        """The step's use of y_k: gated by Φ for ``mkf_paper``, else whenever it is there."""
+        if self.mode == 'mkf_paper':
+            self.gate()
+            self.update('do')
+        else:
+            self.update('have')
+
     def update(self, do: str) -> None:
         """The Joseph-form measurement update, or the innovation alone."""
         s, n, p = self.s, self.n, self.p
@@ -321,11 +329,7 @@ def _step_source(spec: KernelSpec, mode: str) -> str:
         g.emit('tvp = float(truth.v_prev)')
         g.emit('if zone != 1 and zone != 2 and zone != 3:')
         g.emit('    return self._reference_step(u, y, truth)')
-    if mode == 'mkf_paper':
-        g.gate()
-        g.update('do')
-    else:
-        g.update('have')
+    g.measurement()
 
     def tail() -> None:
         g.emit(f'self._s = ({", ".join("n" + nm for nm in names)},)')
@@ -367,11 +371,7 @@ def _run_source(spec: KernelSpec, mode: str) -> str:
         g.emit('for k, u, y in zip(range(len(U)), U, Y):')
     g.ind += 1
     g.emit('have = y - y == 0.0')
-    if mode == 'mkf_paper':
-        g.gate()
-        g.update('do')
-    else:
-        g.update('have')
+    g.measurement()
 
     def tail() -> None:
         g.emit(f'pack(mv, k*{width}, {", ".join(names)}, float(zone), v, nu, S, '
