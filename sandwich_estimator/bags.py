@@ -2722,8 +2722,7 @@ def _estimate_per_message(source: str | Path, out: str | Path, model: SandwichMo
 
 def _with_probabilities(pipes: Mapping[str, EstimationPipeline]) -> set[str]:
     """The namespaces whose estimator gives zone probabilities (imm, pf): the live node's test."""
-    return {ns for ns, p in pipes.items()
-            if getattr(p.estimator, 'zone_probabilities', None) is not None}
+    return {ns for ns, p in pipes.items() if p.has_probabilities}
 
 
 # =========================================================================== evaluation

@@ -201,7 +201,8 @@ class EstimationPipeline:
         #: None, or a recorder told of every estimator step that stands and every
         #: re-initialisation (:class:`.smoother.Trace`: what the RTS smoother needs)
         self.trace: Any = None
-        self._has_probs = getattr(self.estimator, 'zone_probabilities', None) is not None
+        #: whether the estimator gives zone probabilities (imm, pf): then each Output has them
+        self.has_probabilities = getattr(self.estimator, 'zone_probabilities', None) is not None
         back = self.config.backward_restart
         self._restart_ns = int(back * 1e9) if back > 0 else None
         self._held: list[_Held] = []
@@ -360,7 +361,7 @@ class EstimationPipeline:
             # ν²/S as a product: `ν ** 2` raises OverflowError for a huge (corrupt) ν
             self.nis_sum += result.innovation * result.innovation / result.innovation_var
             self.nis_count += 1
-        if self._has_probs:
+        if self.has_probabilities:
             probs = self.estimator.zone_probabilities  # type: ignore[attr-defined]
             return Output(stamp_ns, result, rejected, None if probs is None else probs.copy())
         return Output(stamp_ns, result, rejected)
@@ -442,8 +443,7 @@ class EstimationPipeline:
         out_upd = np.empty(N, dtype=bool)
         out_rej = np.zeros(N, dtype=np.int8)
         # the zone probabilities (imm, pf) after each sample, as the live node publishes them
-        out_p = (np.empty((N, 3)) if getattr(self.estimator, 'zone_probabilities', None)
-                 is not None else None)
+        out_p = np.empty((N, 3)) if self.has_probabilities else None
         have = np.zeros(N, dtype=bool)
         snaps = sorted(int(p) for p in snapshots if 0 <= int(p) < N)
         taken: list[Counters] = []

@@ -182,8 +182,7 @@ class EstimatorNode(Node):
         # ~/zone_probabilities only for a filter that gives them (imm, pf)
         self.pub_probs = (publisher(Float64MultiArray, '~/' + topics.EST_ZONE_PROBABILITIES,
                                     out_qos)
-                          if getattr(self.pipeline.estimator, 'zone_probabilities', None)
-                          is not None else None)
+                          if self.pipeline.has_probabilities else None)
         self._msgs = conv.EstimateMessages(self.state_names,
                                            zone_probabilities=self.pub_probs is not None)
         self.pub_diag = publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
