@@ -671,22 +671,18 @@ def test_estimate_runs_the_pipelines_in_a_process_for_long_bags_only(tmp_path: P
 
 
 def test_bulk_writer_takes_single_messages_too(tmp_path: Path) -> None:
-    path = tmp_path / 'b'
-    with bags.BagWriter(path, bulk=True, custom_data={'k': 'v'}) as w:
-        w.add_topic('/joint_states', bags.JOINT_STATE)
-        w.add_topic('/truth/zone', bags.UINT8)
-        for k in range(3000):
-            w.write('/joint_states', BASE + k * T_NS, _js(BASE + k * T_NS))
-            if k % 2 == 0:
-                w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
-    ref = tmp_path / 'r'
-    with bags.BagWriter(ref, custom_data={'k': 'v'}) as w:
-        w.add_topic('/joint_states', bags.JOINT_STATE)
-        w.add_topic('/truth/zone', bags.UINT8)
-        for k in range(3000):
-            w.write('/joint_states', BASE + k * T_NS, _js(BASE + k * T_NS))
-            if k % 2 == 0:
-                w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
+    def write(path: Path, bulk: bool) -> None:
+        with bags.BagWriter(path, bulk=bulk, custom_data={'k': 'v'}) as w:
+            w.add_topic('/joint_states', bags.JOINT_STATE)
+            w.add_topic('/truth/zone', bags.UINT8)
+            for k in range(3000):
+                w.write('/joint_states', BASE + k * T_NS, _js(BASE + k * T_NS))
+                if k % 2 == 0:
+                    w.write('/truth/zone', BASE + k * T_NS, bags.uint8(2))
+
+    path, ref = tmp_path / 'b', tmp_path / 'r'
+    write(path, bulk=True)
+    write(ref, bulk=False)
     assert all_messages(path) == all_messages(ref)
     assert metadata(path) == metadata(ref)
 
