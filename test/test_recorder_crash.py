@@ -117,11 +117,23 @@ def stopped(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]
                 def chunks_on_disk() -> dict[str, int]:
                     files = {w: partial_file(outs[w]) for w in WAYS}
                     return {w: bags.scan_mcap(f).chunks if f else 0 for w, f in files.items()}
-                # this test's own subscription sees the samples too (a reference that
-                # overlaps what the recorders hold before the kill)
-                h.spin_until(lambda: len(published) >= 20
-                             and min(chunks_on_disk().values()) >= MIN_CHUNKS,
-                             timeout_sec=60, what=f'{MIN_CHUNKS} chunks from every recorder')
+                # this test's own subscription sees the samples too: a reference that must
+                # overlap what the recorders hold before the kill.  It may match the
+                # simulator later than the recorders do, so the chunks are counted from its
+                # first sample on: two whole chunks written after it hold samples it saw.
+                first: dict[str, int] = {}
+
+                def ready() -> bool:
+                    if not len(published):
+                        return False
+                    on_disk = chunks_on_disk()
+                    if not first:
+                        first.update(on_disk)
+                    return len(published) >= 20 and all(
+                        on_disk[w] >= max(MIN_CHUNKS, first[w] + 2) for w in WAYS)
+                h.spin_until(ready, timeout_sec=60,
+                             what=f'{MIN_CHUNKS} chunks from every recorder, 2 after the '
+                                  'first sample this test saw')
             except TimeoutError as err:
                 raise AssertionError(f'{err}\n{describe()}') from err
             before = bags.scan_mcap(partial_file(outs['kill']))     # type: ignore[arg-type]
