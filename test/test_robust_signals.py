@@ -99,6 +99,10 @@ def test_sigint_and_sigterm_at_full_rate_exit_cleanly_within_two_seconds(
                     p.popen.send_signal(signals[procs.index(p)])
                     waiters.append(threading.Thread(target=_exit_time, args=(p, sent, times)))
                     waiters[-1].start()
+                # the test's subscription goes on taking /diagnostics meanwhile, as a
+                # subscriber in use does (the exiting node flushes its last messages to it)
+                h.spin_until(lambda: not any(w.is_alive() for w in waiters),
+                             timeout_sec=EXIT_WITHIN_SEC + 10.0, what='the exits')
                 for w in waiters:
                     w.join()
                 for p in pair:
