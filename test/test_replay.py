@@ -257,3 +257,47 @@ def test_recorder_process_refuses_an_existing_output_with_one_error_line(tmp_pat
     assert err[-1].startswith('ERROR: recorder: ') and str(tmp_path / 'x') in err[-1]
     assert [ln for ln in err if 'ERROR' in ln] == [err[-1]]
     assert 'Traceback' not in p.stderr() and (tmp_path / 'x' / 'f').read_text() == 'keep'
+
+
+# --------------------------------------------------------------------------- the source
+
+
+def test_replay_source_streams_the_selection_on_every_pass_in_memory_of_one_chunk(
+        bag: Path, tmp_path: Path) -> None:
+    """ReplaySource gives iter_raw's messages (selected topics, from start_offset on) on
+    every pass, and holds one chunk, not the bag: the peak traced memory of a pass over a
+    bag 4× longer is the same, to a tenth of the longer bag's size on disk."""
+    import tracemalloc
+
+    from sandwich_estimator.ros.replay_node import ReplaySource
+
+    every = [(t, log, d) for t, _, log, d in bags.iter_raw(bag)]
+    src = ReplaySource(bag, ['joint_states', '/truth/zone'], 1.0)
+    first = min(log for _, log, _ in every) + 1_000_000_000
+    want = [r for r in every if r[0] in ('/joint_states', '/truth/zone') and r[1] >= first]
+    assert len(src) == len(want) > 0 and src.first_log_ns == want[0][1]
+    assert [tuple(r) for r in src] == want == [tuple(r) for r in src]     # two passes
+    assert set(src.types) == {'/joint_states', '/truth/zone'}
+    empty = ReplaySource(bag, None, 1e6)                 # nothing after the offset
+    assert len(empty) == 0 and empty.first_log_ns is None and list(empty) == []
+    with pytest.raises(BagError, match='no topic /nope'):
+        ReplaySource(bag, ['/nope'], 0.0)
+
+    def peak(path: Path) -> tuple[int, int]:
+        tracemalloc.start()
+        try:
+            n = sum(1 for _ in ReplaySource(path, None, 0.0))
+            return n, tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+    small, big = tmp_path / 'small', tmp_path / 'big'
+    bags.write_experiment(small, bags.SCENARIOS['xaxis_square_sine'], samples=10_000)
+    bags.write_experiment(big, bags.SCENARIOS['xaxis_square_sine'], samples=40_000)
+    (n_small, p_small), (n_big, p_big) = peak(small), peak(big)
+    size_big = sum(f.stat().st_size for f in big.iterdir())
+    print(f'ReplaySource peak traced memory: {n_small} messages {p_small / 2**20:.2f} MiB, '
+          f'{n_big} messages {p_big / 2**20:.2f} MiB (bag {size_big / 2**20:.2f} MiB on disk)')
+    assert n_big == 4 * n_small
+    # both bags span many 1 MiB chunks: the peak is one chunk's, whatever the length
+    # (holding the messages, as the loader once did, costs ≈ 200 B each: 24 MiB more here)
+    assert abs(p_big - p_small) < 0.1 * size_big

@@ -4,7 +4,7 @@ test_robust_files.py).
 Every damaged bag goes through each reader entry point a user meets: ``sandwich estimate``,
 ``sandwich identify``, ``sandwich evaluate`` (the damaged bag as ``--truth``, or as the
 estimate bag), ``sandwich plot`` (the damaged estimate bags) and the replay node's loader
-(``replay_node.load_records``).  One child process imports everything once, then runs
+(``replay_node.ReplaySource``, which reads the bag through once at start).  One child process imports everything once, then runs
 each (case, entry point) in a fork of its own, with its address space limited to 3 GiB and
 ended by an alarm after 30 s, an audit hook recording every file opened, two forks at a
 time; it reports exit code, output, time and peak resident memory (``ru_maxrss``).
@@ -223,7 +223,7 @@ def _estimate_cases(tmp: Path, est: Path) -> dict[str, tuple[Path, str]]:
     return out
 
 
-#: runs in the child: each job through cli.main (or load_records) in a fork of its own
+#: runs in the child: each job through cli.main (or ReplaySource) in a fork of its own
 _CHILD = textwrap.dedent('''
     import contextlib, io, json, os, resource, signal, sys, time, traceback
     resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
@@ -277,7 +277,7 @@ _CHILD = textwrap.dedent('''
                 try:
                     if job['argv'][0] == 'replay':
                         try:
-                            records, _ = replay_node.load_records(job['argv'][1], None, 0.0)
+                            records = replay_node.ReplaySource(job['argv'][1], None, 0.0)
                             rc = 0
                             print(f'{len(records)} records')
                         except SandwichError as e:
@@ -560,8 +560,8 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
 
 @pytest.mark.xfail(strict=True, reason=(
     'not reached for a 0.8 MB bag: a successful read costs a fixed working set above the '
-    'small-bag baseline (measured: estimate +6-10 MiB, identify +1-6 MiB, the replay loader '
-    '+5 MiB as it holds the whole bag, evaluate +1.8 MiB, plot of a 1.3 MB estimate bag '
+    'small-bag baseline (measured: estimate +6-10 MiB, identify +1-6 MiB, the replay source '
+    '+3.5 MiB (one 1 MiB chunk as rosbags expands it), evaluate +1.8 MiB, plot of a 1.3 MB estimate bag '
     '+2.8 MiB); test_fastbag checks that estimate\'s does not grow with the bag'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""

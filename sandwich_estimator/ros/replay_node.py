@@ -1,7 +1,8 @@
 """``replay_node``: publish a bag's topics with their recorded timing (``ros2 bag play`` stand-in).
 
-The bag (rosbag2 directory or .mcap, read with :mod:`sandwich_estimator.bags`) is loaded
-at start; each message is published as its serialised CDR bytes (no re-encoding) on its
+The bag (rosbag2 directory or .mcap, read with :mod:`sandwich_estimator.bags`) is read
+through once at start (a damaged bag is refused then), and streamed from the file on each
+pass, so memory does not grow with the bag (:class:`ReplaySource`); each message is published as its serialised CDR bytes (no re-encoding) on its
 recorded topic, at ``t_wall = t_start + (t_log − t_first) / rate``.  Parameters:
 
 - ``bag`` (string, required): the bag;
@@ -32,7 +33,7 @@ import math
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -69,19 +70,44 @@ def message_class(msgtype: str) -> Any:
         raise ConfigError(msg) from err
 
 
-def load_records(path: str | Path, topics: list[str] | None, start_offset: float
-                 ) -> tuple[list[Record], dict[str, str]]:
-    """The bag's messages (selected topics, from ``start_offset`` s on) and their types."""
-    info = bags.bag_info(path)
-    wanted = list(info.topics) if not topics else [t if t.startswith('/') else '/' + t for t in topics]
-    missing = [t for t in wanted if t not in info.topics]
-    if missing:
-        msg = f'{path}: no topic {", ".join(missing)} (topics: {", ".join(sorted(info.topics))})'
-        raise bags.BagError(msg)
-    first = info.start_ns + round(start_offset * 1e9)
-    records = [Record(t, log, data) for t, _, log, data in bags.iter_raw(path, wanted) if log >= first]
-    types = {t: info.topics[t].msgtype for t in wanted}
-    return records, types
+class ReplaySource:
+    """The messages of a bag to replay (selected topics, from ``start_offset`` s on),
+    streamed from the file on every pass, so memory is one chunk's, not the bag's.
+
+    Built, it has read the selection through once (``count``, ``first_log_ns``): a bag
+    damaged anywhere, or with none of the topics, is refused at start-up (BagError), not
+    part-way through playback.
+    """
+
+    def __init__(self, path: str | Path, topics: list[str] | None, start_offset: float) -> None:
+        self.path = path
+        info = bags.bag_info(path)
+        wanted = list(info.topics) if not topics else [
+            t if t.startswith('/') else '/' + t for t in topics]
+        missing = [t for t in wanted if t not in info.topics]
+        if missing:
+            msg = f'{path}: no topic {", ".join(missing)} (topics: {", ".join(sorted(info.topics))})'
+            raise bags.BagError(msg)
+        self.wanted = wanted
+        self.first_ns = info.start_ns + round(start_offset * 1e9)
+        #: the type of each selected topic
+        self.types = {t: info.topics[t].msgtype for t in wanted}
+        self.count = 0
+        #: the log time of the first message played (None: nothing to play)
+        self.first_log_ns: int | None = None
+        for rec in self:
+            if self.first_log_ns is None:
+                self.first_log_ns = rec.log_ns
+            self.count += 1
+
+    def __iter__(self) -> Iterator[Record]:
+        """One pass over the messages, in log-time order (BagError if the file changed)."""
+        for t, _, log, data in bags.iter_raw(self.path, self.wanted):
+            if log >= self.first_ns:
+                yield Record(t, log, data)
+
+    def __len__(self) -> int:
+        return self.count
 
 
 class ReplayNode(Node):
@@ -104,7 +130,8 @@ class ReplayNode(Node):
         super().__init__(node_name, **kwargs)
         try:
             self._declare()
-            self.records, self.types = load_records(self.bag, self.topic_selection, self.start_offset)
+            self.records = ReplaySource(self.bag, self.topic_selection, self.start_offset)
+            self.types = self.records.types
             self.msg_classes = {t: message_class(mt) for t, mt in self.types.items()}
         except SandwichError as err:
             name = self.get_name()
@@ -227,9 +254,9 @@ class ReplayNode(Node):
                 self.done.set_result(self.published)
 
     def _play_once(self) -> bool:
-        if not self.records:
+        t_bag0 = self.records.first_log_ns
+        if t_bag0 is None:
             return True
-        t_bag0 = self.records[0].log_ns
         t_wall0 = time.monotonic()
         last_clock = -1
         for rec in self.records:
