@@ -227,8 +227,17 @@ void run(int mode, int n, int n1, const double *A, const double *B, const double
          const long *TZ, const double *TV, double *ox, double *oP, long *oz, double *ov,
          double *onu, double *oS, unsigned char *oupd)
 {
-    double h[64], K[64], g[64], xn[64], T[64 * 64], G[64 * 64];
+    double h[64], K[64], g[64], xn[64], acc[64], T[64 * 64], G[64 * 64];
+    static double AT[4 * 64 * 64];     /* AT[z][l][j] = A_z[j][l] in row j's structural range */
     double op = opv[0], vp = opv[1];
+    for (int z = 0; z < 4; ++z) {
+        int lo2 = z == 2 ? n1 : 0;
+        for (int i = 0; i < n * n; ++i) AT[z * n * n + i] = 0.0;
+        for (int j = 0; j < n; ++j) {
+            int lo = j >= n1 ? lo2 : 0, hi = j < n1 ? n1 : n;
+            for (int l = lo; l < hi; ++l) AT[(z * n + l) * n + j] = A[(z * n + j) * n + l];
+        }
+    }
     for (int k = 0; k < N; ++k) {
         double u = U[k], y = Y[k];
         int have = (y - y == 0.0), doit = have;
@@ -239,11 +248,9 @@ void run(int mode, int n, int n1, const double *A, const double *B, const double
             if (o > vp / m1 + D1 && d >= 0.0) doit = 0;
             else if (o < vp / m2 - D2 && d < 0.0) doit = 0;
         }
-        for (int i = 0; i < n; ++i) {
-            double s = 0.0;
-            for (int j = n1; j < n; ++j) s += C[j] * P[i * n + j];
-            h[i] = s;
-        }
+        for (int i = 0; i < n; ++i) h[i] = 0.0;
+        for (int j = n1; j < n; ++j)
+            for (int i = 0; i < n; ++i) h[i] += C[j] * P[j * n + i];
         double s = 0.0;
         for (int i = n1; i < n; ++i) s += C[i] * h[i];
         double S = s + R, cx = 0.0, nu;
@@ -254,18 +261,15 @@ void run(int mode, int n, int n1, const double *A, const double *B, const double
             for (int i = 0; i < n; ++i) x[i] = x[i] + K[i] * nu;
             for (int i = 0; i < n; ++i)
                 for (int j = 0; j < n; ++j) T[i * n + j] = P[i * n + j] - K[i] * h[j];
-            for (int i = 0; i < n; ++i) {
-                double t = 0.0;
-                for (int j = n1; j < n; ++j) t += C[j] * T[i * n + j];
-                g[i] = t;
-            }
+            for (int i = 0; i < n; ++i) g[i] = 0.0;
+            for (int j = n1; j < n; ++j)
+                for (int i = 0; i < n; ++i) g[i] += C[j] * (P[j * n + i] - K[i] * h[j]);
             for (int i = 0; i < n; ++i) {
                 double r = R * K[i];
-                for (int j = i; j < n; ++j) {
-                    double e = T[i * n + j] - g[i] * K[j] + r * K[j];
-                    P[i * n + j] = e; P[j * n + i] = e;
-                }
+                for (int j = i; j < n; ++j) P[i * n + j] = T[i * n + j] - g[i] * K[j] + r * K[j];
             }
+            for (int i = 0; i < n; ++i)
+                for (int j = 0; j < i; ++j) P[i * n + j] = P[j * n + i];
         } else {
             nu = have ? y - cx : NAN;
         }
@@ -299,19 +303,18 @@ void run(int mode, int n, int n1, const double *A, const double *B, const double
             else if (z == 2) b = B22[i - n1] * vpe;
             else b = 0.0;
             xn[i] = t + b;
-            for (int l = 0; l < n; ++l) {
-                double q = 0.0;
-                for (int j = lo; j < hi; ++j) q += Az[i * n + j] * P[j * n + l];
-                G[i * n + l] = q;
-            }
+            for (int l = 0; l < n; ++l) G[i * n + l] = 0.0;
+            for (int j = lo; j < hi; ++j)
+                for (int l = 0; l < n; ++l) G[i * n + l] += Az[i * n + j] * P[j * n + l];
         }
         for (int i = 0; i < n; ++i) x[i] = xn[i];
-        for (int j = 0; j < n; ++j) {
-            int lo = j >= n1 ? lo2 : 0, hi = j < n1 ? n1 : n;
-            for (int i = 0; i <= j; ++i) {
-                double q = 0.0;
-                for (int l = lo; l < hi; ++l) q += Az[j * n + l] * G[i * n + l];
-                double e = q + Q[i * n + j];
+        const double *ATz = AT + z * n * n;
+        for (int i = 0; i < n; ++i) {
+            for (int j = i; j < n; ++j) acc[j] = 0.0;
+            for (int l = 0; l < n; ++l)
+                for (int j = i; j < n; ++j) acc[j] += ATz[l * n + j] * G[i * n + l];
+            for (int j = i; j < n; ++j) {
+                double e = acc[j] + Q[i * n + j];
                 P[i * n + j] = e; P[j * n + i] = e;
             }
         }
@@ -623,6 +626,13 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
                     runner('mkf', 'numba', N_o, m, seq), N_o)
             cands[f'mkf run, numba generic loop, orders {n1}+{n2}'] = per_step(
                 runner('mkf', 'numba-generic', N_o, m, seq), N_o)
+            if not isinstance(c_fn, str):             # the C peer for the same orders
+                e_o = SwitchedKalmanFilter(m, 'mkf')
+                call_o = _c_runner(c_fn, e_o._spec, 'mkf', e_o.x0,
+                                   np.triu(e_o.P0) + np.triu(e_o.P0, 1).T,
+                                   fast.c1_dot(e_o._spec, e_o.x0),
+                                   np.ascontiguousarray(seq[0]), np.ascontiguousarray(seq[1]))
+                cands[f'mkf run, C loop -O3, orders {n1}+{n2}'] = per_step(call_o, N_o)
     # the estimators beyond the paper: their run is a loop over step (no compiled loop)
     from .filters import make_estimator
 
@@ -664,9 +674,16 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
     for n1, n2 in orders:
         un = by.get(f'mkf run, numba loop, orders {n1}+{n2}')
         ge = by.get(f'mkf run, numba generic loop, orders {n1}+{n2}')
+        co = by.get(f'mkf run, C loop -O3, orders {n1}+{n2}')
         if un is not None and ge is not None and un.median and ge.median:
             ge.ratio = ge.median / un.median
             ge.ratio_to = 'slower than the loop for these orders'
+        best = un if un is not None and un.median else ge
+        if co is not None and co.median and best is not None and best.median:
+            label = best.name.split(', ')[1]
+            slower = co.median >= best.median
+            co.ratio = co.median / best.median if slower else best.median / co.median
+            co.ratio_to = f'{"slower" if slower else "faster"} than the {label}'
     extra['unrolled_up_to_states'] = fast.MAX_UNROLLED_ORDER
     return rows, extra
 
@@ -1291,15 +1308,23 @@ def goals(rows: list[Row]) -> list[Goal]:
                     '-' if base is None else f'{base:.3f} µs/step',
                     None if base is None else base <= 0.5))
     best: dict[str, float] = {}                 # per order: the loop for it, else the generic one
+    c_orders: dict[str, float] = {}             # per order: the C peer's time
     for row in rows:
         if row.section == 'sequence' and ', orders ' in row.name and row.median is not None:
             order = row.name.rsplit(' ', 1)[1]
-            if 'generic' not in row.name or order not in best:
+            if 'C loop' in row.name:
+                c_orders[order] = row.median
+            elif 'generic' not in row.name or order not in best:
                 best[order] = row.median
     if best:
         out.append(Goal('whole-sequence MKF, other orders', '≤ 0.5 µs/step',
                         ', '.join(f'{o}: {v:.3f}' for o, v in best.items()),
                         all(v <= 0.5 for v in best.values())))
+    if best and c_orders:
+        ratios = {o: best[o] / c_orders[o] for o in best if o in c_orders}
+        out.append(Goal('whole-sequence MKF vs the C loop, other orders', 'within 10×',
+                        ', '.join(f'{o}: {r:.2f}×' for o, r in ratios.items()),
+                        all(r <= 10 for r in ratios.values())))
     c = med('mkf run, C loop -O3 (peer)')
     gen = med('mkf run, numba generic loop')
     if c is not None and base is not None:

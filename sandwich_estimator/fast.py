@@ -559,6 +559,13 @@ def _kernel_loop(mode: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, C1: np.
     ascending index order from 0.0 over the structurally non-zero range (C = [0, C2],
     A12 = 0, and A21 = 0 in zone 2); the model's other zeros add exact zeros.  That is the
     generated scalar code's order, so both give bit-identical results.
+
+    The loops are ordered so that the innermost one runs along a row (contiguous, and
+    independent from one index to the next, so the compiler vectorises it) while each
+    element's own sum still takes its terms in that order: P Cᵀ and P⁻ = (A P) Aᵀ are
+    accumulated row by row (P symmetric: column i of P is its row i), the latter over the
+    rows of A_z transposed, with the entries outside a row's structural range set to 0.0
+    (adding an exact zero leaves a sum as it is).
     """
     n = x.shape[0]
     N = U.shape[0]
@@ -569,6 +576,16 @@ def _kernel_loop(mode: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, C1: np.
     T = np.empty((n, n))
     G = np.empty((n, n))
     xn = np.empty(n)
+    acc = np.empty(n)
+    # AT[z, l, j] = A[z, j, l] inside row j's structural range, else 0.0
+    AT = np.zeros((4, n, n))
+    for z in range(4):
+        lo2 = n1 if z == 2 else 0
+        for j in range(n):
+            lo = lo2 if j >= n1 else 0
+            hi = n1 if j < n1 else n
+            for ll in range(lo, hi):
+                AT[z, ll, j] = A[z, j, ll]
     nan = np.nan
     for k in range(N):
         u = U[k]
@@ -582,11 +599,13 @@ def _kernel_loop(mode: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, C1: np.
             dlt = o - op
             if (o > vp / m1 + D1 and dlt >= 0.0) or (o < vp / m2 - D2 and dlt < 0.0):
                 do = False                            # zone 1 or 3: no update
-        for i in range(n):                            # h = P Cᵀ
-            s = 0.0
-            for j in range(n1, n):
-                s += C[j] * P[i, j]
-            h[i] = s
+        for i in range(n):                            # h = P Cᵀ (row by row: P = Pᵀ)
+            h[i] = 0.0
+        for j in range(n1, n):
+            c = C[j]
+            Pj = P[j]
+            for i in range(n):
+                h[i] += c * Pj[i]
         s = 0.0
         for i in range(n1, n):                        # S = C h + R
             s += C[i] * h[i]
@@ -601,19 +620,24 @@ def _kernel_loop(mode: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, C1: np.
             for i in range(n):
                 x[i] = x[i] + K[i] * nu               # x⁺ = x + K ν
             for i in range(n):
+                ki = K[i]
                 for j in range(n):
-                    T[i, j] = P[i, j] - K[i] * h[j]   # T = P − K hᵀ
+                    T[i, j] = P[i, j] - ki * h[j]     # T = P − K hᵀ
             for i in range(n):
-                s = 0.0
-                for j in range(n1, n):
-                    s += C[j] * T[i, j]
-                g[i] = s                              # g = T Cᵀ
+                g[i] = 0.0
+            for j in range(n1, n):                    # g = T Cᵀ; T[i, j] = P[j, i] − K[i] h[j]
+                c = C[j]
+                hj = h[j]
+                for i in range(n):
+                    g[i] += c * (P[j, i] - K[i] * hj)
             for i in range(n):
                 r = R * K[i]
-                for j in range(i, n):                 # P⁺ = T − g Kᵀ + R K Kᵀ
-                    e = T[i, j] - g[i] * K[j] + r * K[j]
-                    P[i, j] = e
-                    P[j, i] = e
+                gi = g[i]
+                for j in range(i, n):                 # P⁺ = T − g Kᵀ + R K Kᵀ (upper part)
+                    P[i, j] = T[i, j] - gi * K[j] + r * K[j]
+            for i in range(n):
+                for j in range(i):
+                    P[i, j] = P[j, i]
             upd = True
         else:
             nu = y - cx if have else nan
@@ -677,21 +701,26 @@ def _kernel_loop(mode: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, C1: np.
             else:
                 b = 0.0
             xn[i] = s + b                             # x⁻ = A x + b
+            Gi = G[i]
             for ll in range(n):                       # G = A P
-                s = 0.0
-                for j in range(lo, hi):
-                    s += A[z, i, j] * P[j, ll]
-                G[i, ll] = s
+                Gi[ll] = 0.0
+            for j in range(lo, hi):
+                a = A[z, i, j]
+                Pj = P[j]
+                for ll in range(n):
+                    Gi[ll] += a * Pj[ll]
         for i in range(n):
             x[i] = xn[i]
-        for j in range(n):
-            lo = lo2 if j >= n1 else 0
-            hi = n1 if j < n1 else n
-            for i in range(j + 1):                    # P⁻ = G Aᵀ + Q
-                s = 0.0
-                for ll in range(lo, hi):
-                    s += A[z, j, ll] * G[i, ll]
-                e = s + Q[i, j]
+        for i in range(n):                            # P⁻ = G Aᵀ + Q (upper part, row i)
+            for j in range(i, n):
+                acc[j] = 0.0
+            for ll in range(n):
+                gl = G[i, ll]
+                ATl = AT[z, ll]
+                for j in range(i, n):
+                    acc[j] += ATl[j] * gl
+            for j in range(i, n):
+                e = acc[j] + Q[i, j]
                 P[i, j] = e
                 P[j, i] = e
         op = o
