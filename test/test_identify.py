@@ -264,24 +264,32 @@ def _xfail(reason: str) -> Any:
 
 GAIN_SPLIT = ('x22 = ŷ[k+1] − v[k] in the eq. (22)–(24) basis moves with the gain split '
               '(v scaled against B22[0] = 1), which the record fixes to a few per cent only')
+#: what the Cramér–Rao analysis (scripts/identify_bounds/crb.py) says of each miss: either
+#: the record cannot pin the model well enough for any unbiased estimator, or it can and
+#: ``identify``'s equation-error criterion is biased there
+BIASED = 'bias of the criterion, not the record: '
 ALL = [*SHIPPED_CASES, *FURTHER_CASES]
 FIT_CASES = ALL
 BACKLASH_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine', 'motor1_load3_low',
     pytest.param('motor1_load3_mid', marks=_xfail(
-        'D1 +15 % (D2 +3 %): the equation-error estimate of D1 scatters by ±12 % over '
-        'seeds at this noise level (process noise on o)')),
+        f'D1 +15 % (D2 +3 %); {BIASED}the Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), '
+        'and D1 scatters by ±12 % over seeds')),
     'motor3_load2_low', 'motor3_load2_mid']
 MKF_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine',
     pytest.param('xaxis_high_noise', marks=_xfail(
-        f'≈ 6×: the backlash is not identifiable at this noise (D → 0); {GAIN_SPLIT}')),
+        f'≈ 6× (D → 0); {BIASED}the bound on D is 1.3–8.3 % and models drawn from it reach '
+        '≤ 1.2× in 79–100 % of draws')),
     pytest.param('paper_sim', marks=_xfail(
-        f'≈ 2×: the backlash is buried in the paper\'s noise and L1/L2 split poorly; {GAIN_SPLIT}')),
+        "≈ 2×: D1 is not identifiable from 1400 samples at the paper's noise (bound ≥ 48 %); "
+        'models drawn from the bound reach ≤ 1.2× in 33–80 % of draws')),
     'motor1_load3_low',
-    pytest.param('motor1_load3_mid', marks=_xfail(f'≈ 2.7×: D1 +15 %; {GAIN_SPLIT}')),
+    pytest.param('motor1_load3_mid', marks=_xfail(
+        f'≈ 2.7×: D1 +15 %; {BIASED}at ±1σ of the bound the MKF is 1.04–1.37×')),
     pytest.param('motor3_load2_low', marks=_xfail(
-        f'≈ 1.6× (x21 1.13×, x22 2.4×): at low noise the true MKF error is tiny; {GAIN_SPLIT}')),
+        f'≈ 1.6×; out of reach from this record: {GAIN_SPLIT}: the MKF stays within 1.2× '
+        'only for a split error under 0.18 %, and its bound is 1.97 % (7×–7.7× at ±1σ)')),
     'motor3_load2_mid']
 
 
