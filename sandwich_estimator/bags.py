@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import cdr, fast, topics
+from . import cdr, fast, topics, worker
 from .errors import BagError, ConfigError, SandwichError
 from .filters import FilterConfig, make_estimator
 from .model import ZONES, SandwichModel, excitation_input, load_model, model_from_dict
@@ -2410,73 +2410,94 @@ class _EstimateRows:
 PARALLEL_MIN_SAMPLES = 4000
 
 
-def _usable_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 def _parallel_default(samples: int) -> bool:
-    """Fork only where it is cheap and safe: Linux, two CPUs, no other Python thread
-    running here (a host with threads, e.g. a ROS executor, keeps everything in-process)."""
-    import threading
-
-    return (sys.platform.startswith('linux') and _usable_cpus() >= 2
-            and samples >= PARALLEL_MIN_SAMPLES and threading.active_count() == 1)
+    """Fork only where it is cheap and safe (:func:`worker.can_fork`: Linux, two CPUs, no
+    other Python thread running here), for :data:`PARALLEL_MIN_SAMPLES` samples or more."""
+    return samples >= PARALLEL_MIN_SAMPLES and worker.can_fork()
 
 
-def _pipeline_worker(pipes: dict[str, EstimationPipeline], jobs: Any, results: Any,
-                     numba: bool) -> None:
-    """The forked process of :class:`_PipelineRunner`: blocks in, batches out, then the
-    pipelines themselves (their counters and filter state) when the input ends."""
-    try:
-        if numba:
-            fast.have_numba()             # loaded: the whole-sequence runs take its loop
-        while True:
-            job = jobs.get()
-            if job is None:
-                results.put(('done', pipes))
-                return
-            stamp, u, vel, diag_at = job
-            results.put(('batches', [p.process_many(stamp, u, vel, snapshots=diag_at)
-                                     for p in pipes.values()]))
-    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
-        results.put(('error', f'{type(err).__name__}: {err}'))
+#: samples of input the offline estimate holds while its early pipeline process gets ready
+#: (≈ 24 bytes each), read ahead rather than filtered here (see :class:`_PipelineRunner`)
+HOLD_SAMPLES = 150_000
+
+#: seconds a block that would run here waits for the early pipeline process first
+READY_WAIT_S = 0.02
 
 
 class _PipelineRunner:
     """:meth:`EstimationPipeline.process_many` of every pipeline, a block at a time, here
     or (``parallel``) in a forked child process, so that the filters run beside the
-    reading and writing: the same calls on the same samples, so the same batches.
+    reading and writing: the same calls on the same samples in the same order, so the
+    same batches.
 
     :meth:`submit` hands a block over and returns the blocks finished by then, in order
-    (at most ``ahead`` are in the child at a time, so memory stays bounded); :meth:`drain`
-    the rest; :meth:`finish` the pipelines (the child's, with their counters).
+    (at most ``ahead`` are in the child at a time, and at most two come back per call, so
+    memory stays bounded); :meth:`drain` yields the rest; :meth:`finish` gives the
+    pipelines (the child's, with their counters).
+
+    Where the command forked the child at its start (:func:`worker.prestart`), the child
+    is still importing numba when the first blocks come: they are held (up to
+    :data:`HOLD_SAMPLES`, beyond which the oldest run here), and once the child reports
+    ready the pipelines go to it with their state (pickled), then the held blocks; it runs
+    numba's loop (the same numbers as the scalar loop here).  A child that fails before
+    that is ended, and everything runs here.  At the end of the input, held blocks run
+    here one by one until the child is ready.
     """
 
     def __init__(self, pipes: dict[str, EstimationPipeline], parallel: bool, ahead: int = 3,
                  *, numba: bool = False) -> None:
         self.pipes = pipes
         self.ahead = ahead
-        self._pending: deque[Any] = deque()
+        self._pending: deque[Any] = deque()   # meta of the blocks sent to the child
+        self._waiting: deque[tuple[Any, tuple[Any, ...]]] = deque()   # (meta, job) not sent
+        self._held = 0                          # samples in _waiting
         self._proc: Any = None
-        if numba and not parallel:
-            fast.have_numba()             # loaded: the whole-sequence runs take its loop
-        if parallel:
+        self._early = worker.take() if parallel else None
+        if not parallel:
+            worker.stop()                 # an early pipeline process is not needed
+        if self._early is None and parallel:
             import multiprocessing
 
             ctx = multiprocessing.get_context('fork')
             self._jobs = ctx.Queue()       # put() returns at once (a feeder thread sends)
             self._results = ctx.Queue()
-            self._proc = ctx.Process(target=_pipeline_worker,
+            self._proc = ctx.Process(target=worker.serve,
                                      args=(pipes, self._jobs, self._results, numba),
                                      name='sandwich-pipelines', daemon=True)
             self._proc.start()
+        elif numba and not parallel:
+            fast.have_numba()             # loaded: the whole-sequence runs take its loop
 
     @property
     def parallel(self) -> bool:
         return self._proc is not None
+
+    def _adopt(self, wait: float = 0.0) -> None:
+        """If the early child reports ready (within ``wait`` seconds), the pipelines go to it."""
+        import queue
+
+        early = self._early
+        if early is None:
+            return
+        try:
+            kind, value = early.results.get(timeout=wait) if wait else early.results.get_nowait()
+        except queue.Empty:
+            if not early.proc.is_alive():
+                self._drop_early()
+            return
+        if kind != 'ready':               # it failed: everything stays here
+            self._drop_early()
+            return
+        self._early = None
+        self._proc, self._jobs, self._results = early.proc, early.jobs, early.results
+        self._jobs.put((self.pipes, bool(value)))
+
+    def _drop_early(self) -> None:
+        early, self._early = self._early, None
+        if early is not None:
+            with contextlib.suppress(Exception):
+                early.proc.terminate()
+                early.proc.join(timeout=5)
 
     def _get(self) -> Any:
         import queue
@@ -2494,28 +2515,64 @@ class _PipelineRunner:
                 raise BagError(msg)
             return kind, value
 
-    def submit(self, meta: Any, stamp: np.ndarray, u: np.ndarray, vel: np.ndarray,
-               diag_at: list[int]) -> list[tuple[Any, list[Batch]]]:
+    def _here(self) -> tuple[Any, list[Batch]]:
+        """The oldest waiting block, run in this process."""
+        meta, (stamp, u, vel, diag_at) = self._waiting.popleft()
+        self._held -= len(stamp)
+        return meta, [p.process_many(stamp, u, vel, snapshots=diag_at)
+                      for p in self.pipes.values()]
+
+    def _send(self) -> None:
+        """Waiting blocks to the child, up to ``ahead`` there."""
+        while self._waiting and len(self._pending) < self.ahead:
+            meta, job = self._waiting.popleft()
+            self._held -= len(job[0])
+            self._jobs.put(job)
+            self._pending.append(meta)
+
+    def _step(self, limit: int) -> list[tuple[Any, list[Batch]]]:
+        """Finished blocks, in order, at most ``limit`` (``limit=0``, at the end: one, and
+        any block may run here): from the child once ``ahead`` blocks are there, or run
+        here (in-process, or while an early child is not ready: the oldest block beyond
+        :data:`HOLD_SAMPLES`, after a moment for the child)."""
+        most = limit or 1
+        done: list[tuple[Any, list[Batch]]] = []
+        self._adopt()
+        while self._early is not None and self._waiting and len(done) < most and (
+                self._held > HOLD_SAMPLES or not limit):
+            self._adopt(READY_WAIT_S)
+            if self._early is None:
+                break
+            done.append(self._here())
+        if self._early is not None:       # the rest held
+            return done
         if self._proc is None:
-            return [(meta, [p.process_many(stamp, u, vel, snapshots=diag_at)
-                            for p in self.pipes.values()])]
-        self._jobs.put((stamp, u, vel, diag_at))
-        self._pending.append(meta)
-        done = []
-        while len(self._pending) >= self.ahead:
+            while self._waiting and len(done) < most:
+                done.append(self._here())
+            return done
+        self._send()
+        while self._pending and len(done) < most and (len(self._pending) >= self.ahead
+                                                      or not limit):
             done.append((self._pending.popleft(), self._get()[1]))
+            self._send()
         return done
 
-    def drain(self) -> list[tuple[Any, list[Batch]]]:
-        done = []
-        while self._pending:
-            done.append((self._pending.popleft(), self._get()[1]))
-        return done
+    def submit(self, meta: Any, stamp: np.ndarray, u: np.ndarray, vel: np.ndarray,
+               diag_at: list[int]) -> list[tuple[Any, list[Batch]]]:
+        self._waiting.append((meta, (stamp, u, vel, diag_at)))
+        self._held += len(stamp)
+        return self._step(2)
+
+    def drain(self) -> Iterator[tuple[Any, list[Batch]]]:
+        """The blocks not yet returned, in order, one at a time."""
+        while self._waiting or self._pending:
+            yield from self._step(0)
 
     def finish(self) -> dict[str, EstimationPipeline]:
         """The pipelines after the last block (the child's own, sent back; it then ends)."""
+        assert not self._waiting and not self._pending, 'finish() before drain()'
+        self._drop_early()
         if self._proc is not None:
-            self.drain()
             self._jobs.put(None)
             kind, pipes = self._get()
             assert kind == 'done'
@@ -2526,6 +2583,7 @@ class _PipelineRunner:
 
     def close(self) -> None:
         """Stop the child if it still runs (after an error)."""
+        self._drop_early()
         proc, self._proc = self._proc, None
         if proc is not None:
             with contextlib.suppress(Exception):
@@ -2552,7 +2610,9 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
     stream_in = JointStream(source, info, name, joint, fast=fast_read)
     total = info.topics[name].count
     jname = stream_in.joint
-    # numba's loop costs ≈ 0.6 s to import and load, the scalar loop ≈ 2.5 µs per step
+    # numba's loop costs ≈ 0.5 s to import and load, the scalar loop ≈ 5 µs per step (a
+    # pipeline process forked at the command's start takes numba's loop anyway: it has
+    # imported numba beside the start-up, and the blocks before run here)
     runner = _PipelineRunner(pipes, parallel, numba=not smooth and (
         total * len(spaces) >= NUMBA_BAG_STEPS))
     k0 = 0                        # samples handed over so far

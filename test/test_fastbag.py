@@ -10,7 +10,9 @@ No rclpy here.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import struct
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -709,3 +711,178 @@ def test_estimate_of_a_looped_bag_restarts_as_the_node_does(tmp_path: Path) -> N
         assert len(by_stamp) == N and all(len(xs) == plays for xs in by_stamp.values())
         assert max(float(np.max(np.abs(xs[j] - xs[0])))
                    for xs in by_stamp.values() for j in range(1, plays)) == 0.0
+
+
+# --------------------------------------------------------------------------- the early pipeline process
+
+
+class _WarmUpFailed(BaseException):
+    """Raised in a forked pipeline process's warm-up (not an Exception: nothing catches it
+    on the way but the process's own last resort)."""
+
+
+def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt: str,
+               warm: str = 'numba', hold: int | None = None, **kw: Any) -> dict[str, Any]:
+    """``estimate_bag`` with its pipeline process forked beforehand (``worker.prestart``, as
+    ``sandwich estimate`` does), which may take the pipelines over only ``adopt``: ``first``
+    (before the first block), ``third`` (from the third block on: two run here first),
+    ``drain`` (at the end of the input: every block held until then); ``warm``: the child
+    warms up numba, finds none (``none``: the scalar loop there), fails once taken
+    (``fail``: everything here) or before (``dead``: a pipeline process forked as without
+    it).  The output must be the per-message reference's, message for message."""
+    from sandwich_estimator import worker
+
+    if not worker.can_fork() or not worker._numba_installed():
+        pytest.skip('no forked pipeline process here (threads running, or no numba)')
+    if warm == 'none':
+        monkeypatch.setattr(fast, 'warm_numba', lambda: False)
+    elif warm in ('fail', 'dead'):
+        def fail() -> bool:
+            time.sleep(1.0 if warm == 'fail' else 0.0)   # 'fail': after the runner took it
+            raise _WarmUpFailed
+        monkeypatch.setattr(fast, 'warm_numba', fail)
+    if hold is not None:
+        monkeypatch.setattr(bags, 'HOLD_SAMPLES', hold)
+    seen = {'submits': 0, 'here': 0, 'adopted_at': None, 'allowed': adopt == 'first'}
+    runner = bags._PipelineRunner
+    original_adopt, original_submit = runner._adopt, runner.submit
+    original_here, original_drain = runner._here, runner.drain
+
+    def adopt_(self: Any, wait: float = 0.0) -> None:
+        if self._early is None or not seen['allowed']:
+            return
+        deadline = time.monotonic() + 60                # until it reports (or fails)
+        while self._early.results.empty() and self._early.proc.is_alive() and \
+                time.monotonic() < deadline:
+            time.sleep(0.005)
+        original_adopt(self, wait)
+        if self._early is None and self._proc is not None:
+            seen['adopted_at'] = seen['submits']
+
+    def submit_(self: Any, *a: Any) -> Any:
+        seen['submits'] += 1
+        if adopt == 'third' and seen['submits'] == 3:
+            seen['allowed'] = True
+        return original_submit(self, *a)
+
+    def here_(self: Any) -> Any:
+        seen['here'] += 1
+        return original_here(self)
+
+    def drain_(self: Any) -> Any:
+        seen['allowed'] = True
+        return original_drain(self)
+
+    monkeypatch.setattr(runner, '_adopt', adopt_)
+    monkeypatch.setattr(runner, 'submit', submit_)
+    monkeypatch.setattr(runner, '_here', here_)
+    monkeypatch.setattr(runner, 'drain', drain_)
+    model = load_model('xaxis')
+    ref = bags.estimate_bag(src, tmp_path / f'{name}_ref', model=model, bulk=False, **kw)
+    assert worker.prestart(['estimate', str(src)])
+    if warm == 'dead':
+        early = worker.early()
+        assert early is not None
+        early.proc.join(timeout=60)
+    try:
+        got = bags.estimate_bag(src, tmp_path / name, model=model, **kw)
+    finally:
+        worker.stop()
+    assert worker.early() is None and not multiprocessing.active_children()
+    want = all_messages(tmp_path / f'{name}_ref')
+    msgs = all_messages(tmp_path / name)
+    assert len(msgs) == len(want)
+    for k, (m, w) in enumerate(zip(msgs, want)):
+        assert m == w, (k, m[:2], w[:2])
+    assert metadata(tmp_path / name) == metadata(tmp_path / f'{name}_ref')
+    assert got.counts == ref.counts
+    for ns, pipe in ref.pipelines.items():
+        assert got.pipelines[ns].counters() == pipe.counters()
+    return seen
+
+
+@pytest.mark.parametrize(('adopt', 'hold', 'warm'), [
+    ('first', None, 'numba'), ('third', 0, 'numba'), ('drain', None, 'numba'),
+    ('third', 0, 'none'), ('first', None, 'fail'), ('first', None, 'dead')])
+def test_the_early_pipeline_process_takes_over_with_the_state_and_the_same_numbers(
+        tmp_path: Path, monkeypatch: Any, adopt: str, hold: int | None, warm: str) -> None:
+    N = 24_000                        # six chunks of 4000 samples: six blocks
+    stamps, u, v = _dirty_samples(N, seed=21)
+    src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(N))
+    with np.errstate(all='ignore'):
+        seen = _early_run(tmp_path, monkeypatch, f'{adopt}_{warm}', src, adopt=adopt, hold=hold,
+                          warm=warm, filters=['mkf', 'kf', 'mkf_aug'], diagnostics_period=0.7)
+    assert seen['submits'] == 6
+    if warm == 'fail':                # ended: every block here
+        assert seen['adopted_at'] is None and seen['here'] == 6
+    elif warm == 'dead':              # not taken: the pipeline process forked as without it
+        assert seen['adopted_at'] is None and seen['here'] == 0
+    else:
+        assert seen['adopted_at'] == {'first': 1, 'third': 3, 'drain': 6}[adopt]
+        assert seen['here'] == (2 if adopt == 'third' else 0)
+
+
+def test_an_estimate_of_a_clean_bag_is_the_reference_with_the_early_process(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    src = tmp_path / 'exp'
+    bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=20_000)
+    seen = _early_run(tmp_path, monkeypatch, 'est', src, adopt='third', hold=0)
+    assert seen['adopted_at'] == 3 and seen['here'] == 2
+
+
+def test_the_command_ends_an_early_process_it_does_not_use(tmp_path: Path) -> None:
+    """A short bag (no pipeline process), a bad one (exit 2): nothing is left running."""
+    from _cli import run
+
+    from sandwich_estimator import worker
+
+    src = tmp_path / 'short'
+    bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=600)
+    rc, _, err = run(['estimate', str(src), '--out', str(tmp_path / 'e'), '--quiet'])
+    assert rc == 0, err
+    assert worker.early() is None and not multiprocessing.active_children()
+    (tmp_path / 'not_a_bag').mkdir()
+    rc, _, err = run(['estimate', str(tmp_path / 'not_a_bag'), '--out', str(tmp_path / 'e2')])
+    assert rc == 2 and err.count('ERROR: ') == 1 and 'Traceback' not in err
+    assert worker.early() is None and not multiprocessing.active_children()
+
+
+@pytest.mark.parametrize(('argv', 'wanted'), [
+    (['estimate', 'bag', '--out', 'o'], True), (['estimate', 'bag', '--smooth'], False),
+    (['estimate', '--sm', 'bag'], False), (['estimate', '-h'], False),
+    (['estimate', 'bag', '--help'], False), (['evaluate', 'bag'], False), ([], False)])
+def test_the_early_process_is_only_for_an_estimate_that_forks(argv: list[str], wanted: bool) -> None:
+    from sandwich_estimator import worker
+
+    assert worker.wanted(argv) is wanted
+
+
+def test_an_early_process_ends_when_its_command_dies() -> None:
+    import os
+    import subprocess
+    import sys
+
+    from sandwich_estimator import worker
+
+    if not worker.can_fork() or not worker._numba_installed():
+        pytest.skip('no forked pipeline process here (threads running, or no numba)')
+    code = ('import os; from sandwich_estimator import worker\n'
+            'assert worker.prestart(["estimate", "bag"])\n'
+            'print(worker.early().proc.pid, flush=True)\n'
+            'os._exit(0)                  # no clean-up: as if killed\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout
+    pid = int(out)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            with open(f'/proc/{pid}/stat') as f:
+                state = f.read().rsplit(')', 1)[1].split()[0]
+        except FileNotFoundError:
+            break
+        if state in ('Z', 'X'):
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, 9)
+        pytest.fail('the early pipeline process outlived its command by 30 s')
