@@ -1710,8 +1710,10 @@ class BagWriter:
 #: uncompressed bytes per MCAP chunk (rosbags' writer closes its chunks past 1 MiB too)
 CHUNK_BYTES = 1 << 20
 
-#: zstd level of the bulk writer's chunks (1: ≈ 1.6× faster than the default 3, 15 % larger)
-ZSTD_LEVEL = 1
+#: zstd level of the bulk writer's chunks: −3 (a "fast" level) compresses an estimate bag's
+#: chunks ≈ 1.6× faster than 1 (≈ 730 against 450 MB/s here; 1 was ≈ 1.6× faster than the
+#: default 3), the file ≈ 6 % larger (a one-hour bag: 40.6 MB against 38.4 MB at 1)
+ZSTD_LEVEL = -3
 
 
 def _zstd_compressor(level: int) -> Callable[[bytes], bytes]:
