@@ -1846,21 +1846,25 @@ class _BulkMcap:
         self._futures.append(self._pool.submit(self._emit, data, entries, c_start, c_end))
 
     def _emit(self, data: bytes, entries: list[tuple[int, bytes]], start: int, end: int) -> None:
-        """Compress and write one chunk with its message indexes (the worker thread)."""
+        """Compress and write one chunk with its message indexes (the worker thread), in one
+        write: every write lets go of the GIL, and taking it back waits for the other
+        thread's turn, so one write per chunk keeps the hand-overs few."""
         packed = self._compress(data)
         body = (struct.pack('<QQQI', start, end, len(data), 0) + _str(self.compression)
                 + struct.pack('<Q', len(packed)))
-        bio = self.bio
-        chunk_start = bio.tell()
-        bio.write(struct.pack('<BQ', 0x06, len(body) + len(packed)))
-        bio.write(body)
-        bio.write(packed)
-        chunk_end = bio.tell()
+        head = struct.pack('<BQ', 0x06, len(body) + len(packed))
+        chunk_start = self.bio.tell()
+        chunk_end = chunk_start + len(head) + len(body) + len(packed)
+        parts = [head, body, packed]
         offsets = []
-        for cid, pairs in entries:
-            offsets.append(struct.pack('<HQ', cid, bio.tell()))
-            bio.write(_rec(0x07, struct.pack('<HI', cid, len(pairs)) + pairs))
-        index_len = bio.tell() - chunk_end
+        at = chunk_end
+        for cid, pairs in entries:              # message index records, as _rec(0x07, …)
+            offsets.append(struct.pack('<HQ', cid, at))
+            rec_head = struct.pack('<BQHI', 0x07, 6 + len(pairs), cid, len(pairs))
+            parts += (rec_head, pairs)
+            at += len(rec_head) + len(pairs)
+        self.bio.write(b''.join(parts))
+        index_len = at - chunk_end
         self.chunk_indexes.append(_rec(0x08, struct.pack(
             '<QQQQ', start, end, chunk_start, chunk_end - chunk_start)
             + struct.pack('<I', 10 * len(offsets)) + b''.join(offsets)
@@ -1980,8 +1984,9 @@ class _ChunkStream:
                 j += 1
             mine = recs[i:j]
             pieces: list[Any] = []
-            index: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
-            extra = np.zeros(b - a, dtype=np.int64)   # insert bytes before each row
+            singles: dict[str, tuple[list[int], list[int]]] = {}   # topic → (logs, offsets)
+            rows_at: list[int] = []       # per insert before a row: that row, its bytes
+            sizes: list[int] = []
             at = a
             size = 0
             for q, t, log, rec in mine:
@@ -1989,24 +1994,31 @@ class _ChunkStream:
                     pieces.append(rows[at:q].reshape(-1))
                     size += (q - at) * W
                     at = q
-                ls, os_ = index.setdefault(t, ([], []))
-                ls.append(np.array([log], dtype=np.int64))
-                os_.append(np.array([size], dtype=np.int64))
+                ls, os_ = singles.setdefault(t, ([], []))
+                ls.append(log)
+                os_.append(size)
                 pieces.append(rec)
                 size += len(rec)
                 if q < b:
-                    extra[q - a:] += len(rec)
+                    rows_at.append(q - a)
+                    sizes.append(len(rec))
             if at < b:
                 pieces.append(rows[at:b].reshape(-1))
+            index: dict[str, tuple[np.ndarray, np.ndarray]] = {
+                t: (np.array(ls, dtype=np.int64), np.array(os_, dtype=np.int64))
+                for t, (ls, os_) in singles.items()}
             if b > a:
+                extra = np.zeros(b - a, dtype=np.int64)   # insert bytes before each row
+                if sizes:
+                    np.add.at(extra, rows_at, sizes)
+                    np.cumsum(extra, out=extra)
                 start = np.arange(b - a, dtype=np.int64) * W + extra
                 lg = logs[a:b]
                 for t, off in self.columns:
-                    ls, os_ = index.setdefault(t, ([], []))
-                    ls.append(lg)
-                    os_.append(start + off)
-            self.bag.write_chunk(b''.join(pieces), {
-                t: (np.concatenate(ls), np.concatenate(os_)) for t, (ls, os_) in index.items()})
+                    got = index.get(t)
+                    index[t] = (lg, start + off) if got is None else (
+                        np.concatenate([got[0], lg]), np.concatenate([got[1], start + off]))
+            self.bag.write_chunk(b''.join(pieces), index)
             a, i = b, j
             if a >= m and i >= len(recs):
                 break
@@ -2666,10 +2678,14 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
                 # the latest stamp so far (stamps go back where the pipelines restarted)
                 latest = np.maximum.accumulate(logs) if diag_at and len(logs) else logs
                 inserts = []
+                # per /diagnostics point: the rows up to its sample, the latest stamp by then
+                qs = np.searchsorted(ref.index, diag_at, side='right').tolist() if diag_at else []
+                upto = latest[np.maximum(np.asarray(qs, dtype=np.int64) - 1, 0)].tolist() if (
+                    len(latest)) else [0] * len(qs)
                 for j, p in enumerate(diag_at):
-                    q = int(np.searchsorted(ref.index, p, side='right'))
+                    q = qs[j]
                     if q:
-                        last_stamp = max(last_stamp, int(latest[q - 1]))
+                        last_stamp = max(last_stamp, upto[j])
                     if last_stamp:
                         inserts.append((q, topics.DIAGNOSTICS, last_stamp, cdr.diagnostic_array(
                             last_stamp, [diagnostic_status(ns, b.snapshots[j], jname)
