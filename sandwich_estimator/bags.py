@@ -48,10 +48,10 @@ import math
 import os
 import shutil
 import stat
-import statistics
 import struct
 import sys
 import tempfile
+import time
 import zlib
 from collections import Counter, deque
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
@@ -2156,7 +2156,9 @@ class EstimateSummary:
 
 #: sample-filter steps from which the offline path loads numba's compiled loop (≈ 0.6 s
 #: to import and load, in the pipeline process if there is one) instead of the generated
-#: scalar loop (≈ 2.5 µs per step)
+#: scalar loop (≈ 2.5–5 µs per step).  A pipeline process that ``sandwich estimate``
+#: forked at its start (:func:`worker.prestart`) has loaded numba beside the start-up and
+#: takes its loop whatever the length (:class:`_PipelineRunner`)
 NUMBA_BAG_STEPS = 300_000
 
 
@@ -2215,8 +2217,10 @@ def estimate_bag(
     chunks (:class:`_BulkMcap`).  ``parallel`` (default: on Linux with two or more CPUs,
     for :data:`PARALLEL_MIN_SAMPLES` samples or more) runs the pipelines in a forked
     process beside the reading and writing (:class:`_PipelineRunner`; the same calls, so
-    the same numbers).  ``bulk=False`` is the message-by-message reference.  ``info``:
-    the source's :func:`bag_info`, if the caller has it already.
+    the same numbers): the one ``sandwich estimate`` forked at its start if there is one
+    (:func:`worker.prestart`; it imports numba meanwhile, the blocks read until then are
+    held), else one forked here.  ``bulk=False`` is the message-by-message reference.
+    ``info``: the source's :func:`bag_info`, if the caller has it already.
     """
     if not filters:
         msg = 'filter: expected at least one'
@@ -2431,11 +2435,14 @@ def _parallel_default(samples: int) -> bool:
 
 
 #: samples of input the offline estimate holds while its early pipeline process gets ready
-#: (≈ 24 bytes each), read ahead rather than filtered here (see :class:`_PipelineRunner`)
-HOLD_SAMPLES = 150_000
+#: (24 bytes each: 6 MB), read ahead rather than filtered here (see :class:`_PipelineRunner`)
+HOLD_SAMPLES = 250_000
 
-#: seconds a block that would run here waits for the early pipeline process first
-READY_WAIT_S = 0.02
+#: seconds a block that would run here waits for the early pipeline process first (about
+#: three times what the scalar loop takes for a block here), and in all: beyond, the
+#: process is ended and everything runs here
+READY_WAIT_S = 0.05
+READY_GIVE_UP_S = 2.0
 
 
 class _PipelineRunner:
@@ -2454,8 +2461,9 @@ class _PipelineRunner:
     :data:`HOLD_SAMPLES`, beyond which the oldest run here), and once the child reports
     ready the pipelines go to it with their state (pickled), then the held blocks; it runs
     numba's loop (the same numbers as the scalar loop here).  A child that fails before
-    that is ended, and everything runs here.  At the end of the input, held blocks run
-    here one by one until the child is ready.
+    that is ended, and everything runs here.  At the end of the input the held blocks run
+    here one by one until the child is ready, each after waiting :data:`READY_WAIT_S` for
+    it; after :data:`READY_GIVE_UP_S` of such waits in all the child is ended.
     """
 
     def __init__(self, pipes: dict[str, EstimationPipeline], parallel: bool, ahead: int = 3,
@@ -2465,6 +2473,7 @@ class _PipelineRunner:
         self._pending: deque[Any] = deque()   # meta of the blocks sent to the child
         self._waiting: deque[tuple[Any, tuple[Any, ...]]] = deque()   # (meta, job) not sent
         self._held = 0                          # samples in _waiting
+        self._waited = 0.0                      # seconds waited for the early child
         self._proc: Any = None
         self._early = worker.take() if parallel else None
         if not parallel:
@@ -2548,15 +2557,19 @@ class _PipelineRunner:
         """Finished blocks, in order, at most ``limit`` (``limit=0``, at the end: one, and
         any block may run here): from the child once ``ahead`` blocks are there, or run
         here (in-process, or while an early child is not ready: the oldest block beyond
-        :data:`HOLD_SAMPLES`, after a moment for the child)."""
+        :data:`HOLD_SAMPLES`, after waiting :data:`READY_WAIT_S` for the child)."""
         most = limit or 1
         done: list[tuple[Any, list[Batch]]] = []
         self._adopt()
         while self._early is not None and self._waiting and len(done) < most and (
                 self._held > HOLD_SAMPLES or not limit):
+            t0 = time.monotonic()
             self._adopt(READY_WAIT_S)
+            self._waited += time.monotonic() - t0
             if self._early is None:
                 break
+            if self._waited > READY_GIVE_UP_S:
+                self._drop_early()
             done.append(self._here())
         if self._early is not None:       # the rest held
             return done
@@ -2814,6 +2827,8 @@ def chi2_quantile(p: float, dof: int) -> float:
     if dof < 1:
         msg = f'dof: expected an integer ≥ 1, found {dof}'
         raise ValueError(msg)
+    import statistics                     # imported here: not a cost of every command
+
     nd = statistics.NormalDist()
     if dof == 1:
         return nd.inv_cdf((1.0 + p) / 2.0) ** 2

@@ -729,7 +729,8 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
     ``drain`` (at the end of the input: every block held until then); ``warm``: the child
     warms up numba, finds none (``none``: the scalar loop there), fails once taken
     (``fail``: everything here) or before (``dead``: a pipeline process forked as without
-    it).  The output must be the per-message reference's, message for message."""
+    it), or takes too long (``slow``: given up, everything here).  The output must be the
+    per-message reference's, message for message."""
     from sandwich_estimator import worker
 
     if not worker.can_fork() or not worker._numba_installed():
@@ -741,6 +742,9 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
             time.sleep(1.0 if warm == 'fail' else 0.0)   # 'fail': after the runner took it
             raise _WarmUpFailed
         monkeypatch.setattr(fast, 'warm_numba', fail)
+    elif warm == 'slow':
+        monkeypatch.setattr(fast, 'warm_numba', lambda: time.sleep(60) or True)
+        monkeypatch.setattr(bags, 'READY_GIVE_UP_S', 0.12)   # given up after about 3 waits
     if hold is not None:
         monkeypatch.setattr(bags, 'HOLD_SAMPLES', hold)
     seen = {'submits': 0, 'here': 0, 'adopted_at': None, 'allowed': adopt == 'first'}
@@ -750,6 +754,9 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
 
     def adopt_(self: Any, wait: float = 0.0) -> None:
         if self._early is None or not seen['allowed']:
+            return
+        if warm == 'slow':
+            original_adopt(self, wait)
             return
         deadline = time.monotonic() + 60                # until it reports (or fails)
         while self._early.results.empty() and self._early.proc.is_alive() and \
@@ -803,7 +810,8 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
 
 @pytest.mark.parametrize(('adopt', 'hold', 'warm'), [
     ('first', None, 'numba'), ('third', 0, 'numba'), ('drain', None, 'numba'),
-    ('third', 0, 'none'), ('first', None, 'fail'), ('first', None, 'dead')])
+    ('third', 0, 'none'), ('first', None, 'fail'), ('first', None, 'dead'),
+    ('drain', None, 'slow')])
 def test_the_early_pipeline_process_takes_over_with_the_state_and_the_same_numbers(
         tmp_path: Path, monkeypatch: Any, adopt: str, hold: int | None, warm: str) -> None:
     N = 24_000                        # six chunks of 4000 samples: six blocks
@@ -813,7 +821,7 @@ def test_the_early_pipeline_process_takes_over_with_the_state_and_the_same_numbe
         seen = _early_run(tmp_path, monkeypatch, f'{adopt}_{warm}', src, adopt=adopt, hold=hold,
                           warm=warm, filters=['mkf', 'kf', 'mkf_aug'], diagnostics_period=0.7)
     assert seen['submits'] == 6
-    if warm == 'fail':                # ended: every block here
+    if warm in ('fail', 'slow'):      # ended: every block here
         assert seen['adopted_at'] is None and seen['here'] == 6
     elif warm == 'dead':              # not taken: the pipeline process forked as without it
         assert seen['adopted_at'] is None and seen['here'] == 0
