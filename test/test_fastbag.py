@@ -487,9 +487,8 @@ def test_process_many_with_the_compiled_loop_is_process_per_sample() -> None:
 
 
 def _joint_bag(path: Path, stamps: np.ndarray, u: np.ndarray, v: np.ndarray,
-               logs: np.ndarray | None = None, truth: bool = False, chunk: int = 4000) -> Path:
-    """A joint_states bag written in bulk (the estimate path's own writer), ``chunk``
-    samples to a chunk (4000: ≈ 0.4 MB, chunks like a recorded bag's)."""
+               logs: np.ndarray | None = None, truth: bool = False) -> Path:
+    """A joint_states bag written in bulk (the estimate path's own writer)."""
     tpl = cdr.PayloadTemplate(_js(0, velocity=[0.0], effort=[0.0]), {})
     lay = cdr.joint_state_layout(tpl.data)
     tpl = cdr.PayloadTemplate(tpl.data, {'sec': (4, '<i4', 1), 'nanosec': (8, '<u4', 1),
@@ -499,6 +498,7 @@ def _joint_bag(path: Path, stamps: np.ndarray, u: np.ndarray, v: np.ndarray,
     with bags.BagWriter(path, bulk=True) as w:
         w.add_topic('/joint_states', bags.JOINT_STATE)
         rows = cdr.RecordRows([(w._conns['/joint_states'].id, tpl)])
+        chunk = 4000                  # ≈ 0.4 MB: chunks like a recorded bag's
         for a in range(0, stamps.size, chunk):
             sl = slice(a, a + chunk)
             r = rows.empty(stamps[sl].size)
@@ -721,11 +721,6 @@ class _WarmUpFailed(BaseException):
     on the way but the process's own last resort)."""
 
 
-#: the per-message reference of a bag estimated with the given settings: (summary, messages,
-#: metadata), by the bag's bytes and the settings
-_REFERENCES: dict[tuple[bytes, str], tuple[Any, list[tuple[str, int, bytes]], dict[str, Any]]] = {}
-
-
 def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt: str,
                warm: str = 'numba', hold: int | None = None, **kw: Any) -> dict[str, Any]:
     """``estimate_bag`` with its pipeline process forked beforehand (``worker.prestart``, as
@@ -790,13 +785,7 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
     monkeypatch.setattr(runner, '_here', here_)
     monkeypatch.setattr(runner, 'drain', drain_)
     model = load_model('xaxis')
-    key = (src.read_bytes() if src.is_file() else b''.join(
-        f.read_bytes() for f in sorted(src.glob('*.mcap'))), repr(sorted(kw.items())))
-    if key not in _REFERENCES:                          # the same bag in several cases
-        ref = bags.estimate_bag(src, tmp_path / f'{name}_ref', model=model, bulk=False, **kw)
-        _REFERENCES[key] = (ref, all_messages(tmp_path / f'{name}_ref'),
-                            metadata(tmp_path / f'{name}_ref'))
-    ref, want, want_meta = _REFERENCES[key]
+    ref = bags.estimate_bag(src, tmp_path / f'{name}_ref', model=model, bulk=False, **kw)
     assert worker.prestart(['estimate', str(src)])
     if warm == 'dead':
         early = worker.early()
@@ -807,11 +796,12 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
     finally:
         worker.stop()
     assert worker.early() is None and not multiprocessing.active_children()
+    want = all_messages(tmp_path / f'{name}_ref')
     msgs = all_messages(tmp_path / name)
     assert len(msgs) == len(want)
     for k, (m, w) in enumerate(zip(msgs, want)):
         assert m == w, (k, m[:2], w[:2])
-    assert metadata(tmp_path / name) == want_meta
+    assert metadata(tmp_path / name) == metadata(tmp_path / f'{name}_ref')
     assert got.counts == ref.counts
     for ns, pipe in ref.pipelines.items():
         assert got.pipelines[ns].counters() == pipe.counters()
@@ -824,10 +814,9 @@ def _early_run(tmp_path: Path, monkeypatch: Any, name: str, src: Path, *, adopt:
     ('drain', None, 'slow')])
 def test_the_early_pipeline_process_takes_over_with_the_state_and_the_same_numbers(
         tmp_path: Path, monkeypatch: Any, adopt: str, hold: int | None, warm: str) -> None:
-    N = 6000                          # six chunks of 1000 samples: six blocks
+    N = 24_000                        # six chunks of 4000 samples: six blocks
     stamps, u, v = _dirty_samples(N, seed=21)
-    src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(N),
-                     chunk=1000)
+    src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(N))
     with np.errstate(all='ignore'):
         seen = _early_run(tmp_path, monkeypatch, f'{adopt}_{warm}', src, adopt=adopt, hold=hold,
                           warm=warm, filters=['mkf', 'kf', 'mkf_aug'], diagnostics_period=0.7)
