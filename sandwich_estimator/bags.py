@@ -48,10 +48,10 @@ import math
 import os
 import shutil
 import stat
+import statistics
 import struct
 import sys
 import tempfile
-import time
 import zlib
 from collections import Counter, deque
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import cdr, fast, topics, worker
+from . import cdr, fast, topics
 from .errors import BagError, ConfigError, SandwichError
 from .filters import FilterConfig, make_estimator
 from .model import ZONES, SandwichModel, excitation_input, load_model, model_from_dict
@@ -1710,10 +1710,8 @@ class BagWriter:
 #: uncompressed bytes per MCAP chunk (rosbags' writer closes its chunks past 1 MiB too)
 CHUNK_BYTES = 1 << 20
 
-#: zstd level of the bulk writer's chunks: −3 (a "fast" level) compresses an estimate bag's
-#: chunks ≈ 1.6× faster than 1 (≈ 730 against 450 MB/s here; 1 was ≈ 1.6× faster than the
-#: default 3), the file ≈ 6 % larger (a one-hour bag: 40.6 MB against 38.4 MB at 1)
-ZSTD_LEVEL = -3
+#: zstd level of the bulk writer's chunks (1: ≈ 1.6× faster than the default 3, 15 % larger)
+ZSTD_LEVEL = 1
 
 
 def _zstd_compressor(level: int) -> Callable[[bytes], bytes]:
@@ -1846,25 +1844,21 @@ class _BulkMcap:
         self._futures.append(self._pool.submit(self._emit, data, entries, c_start, c_end))
 
     def _emit(self, data: bytes, entries: list[tuple[int, bytes]], start: int, end: int) -> None:
-        """Compress and write one chunk with its message indexes (the worker thread), in one
-        write: every write lets go of the GIL, and taking it back waits for the other
-        thread's turn, so one write per chunk keeps the hand-overs few."""
+        """Compress and write one chunk with its message indexes (the worker thread)."""
         packed = self._compress(data)
         body = (struct.pack('<QQQI', start, end, len(data), 0) + _str(self.compression)
                 + struct.pack('<Q', len(packed)))
-        head = struct.pack('<BQ', 0x06, len(body) + len(packed))
-        chunk_start = self.bio.tell()
-        chunk_end = chunk_start + len(head) + len(body) + len(packed)
-        parts = [head, body, packed]
+        bio = self.bio
+        chunk_start = bio.tell()
+        bio.write(struct.pack('<BQ', 0x06, len(body) + len(packed)))
+        bio.write(body)
+        bio.write(packed)
+        chunk_end = bio.tell()
         offsets = []
-        at = chunk_end
-        for cid, pairs in entries:              # message index records, as _rec(0x07, …)
-            offsets.append(struct.pack('<HQ', cid, at))
-            rec_head = struct.pack('<BQHI', 0x07, 6 + len(pairs), cid, len(pairs))
-            parts += (rec_head, pairs)
-            at += len(rec_head) + len(pairs)
-        self.bio.write(b''.join(parts))
-        index_len = at - chunk_end
+        for cid, pairs in entries:
+            offsets.append(struct.pack('<HQ', cid, bio.tell()))
+            bio.write(_rec(0x07, struct.pack('<HI', cid, len(pairs)) + pairs))
+        index_len = bio.tell() - chunk_end
         self.chunk_indexes.append(_rec(0x08, struct.pack(
             '<QQQQ', start, end, chunk_start, chunk_end - chunk_start)
             + struct.pack('<I', 10 * len(offsets)) + b''.join(offsets)
@@ -1984,9 +1978,8 @@ class _ChunkStream:
                 j += 1
             mine = recs[i:j]
             pieces: list[Any] = []
-            singles: dict[str, tuple[list[int], list[int]]] = {}   # topic → (logs, offsets)
-            rows_at: list[int] = []       # per insert before a row: that row, its bytes
-            sizes: list[int] = []
+            index: dict[str, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+            extra = np.zeros(b - a, dtype=np.int64)   # insert bytes before each row
             at = a
             size = 0
             for q, t, log, rec in mine:
@@ -1994,31 +1987,24 @@ class _ChunkStream:
                     pieces.append(rows[at:q].reshape(-1))
                     size += (q - at) * W
                     at = q
-                ls, os_ = singles.setdefault(t, ([], []))
-                ls.append(log)
-                os_.append(size)
+                ls, os_ = index.setdefault(t, ([], []))
+                ls.append(np.array([log], dtype=np.int64))
+                os_.append(np.array([size], dtype=np.int64))
                 pieces.append(rec)
                 size += len(rec)
                 if q < b:
-                    rows_at.append(q - a)
-                    sizes.append(len(rec))
+                    extra[q - a:] += len(rec)
             if at < b:
                 pieces.append(rows[at:b].reshape(-1))
-            index: dict[str, tuple[np.ndarray, np.ndarray]] = {
-                t: (np.array(ls, dtype=np.int64), np.array(os_, dtype=np.int64))
-                for t, (ls, os_) in singles.items()}
             if b > a:
-                extra = np.zeros(b - a, dtype=np.int64)   # insert bytes before each row
-                if sizes:
-                    np.add.at(extra, rows_at, sizes)
-                    np.cumsum(extra, out=extra)
                 start = np.arange(b - a, dtype=np.int64) * W + extra
                 lg = logs[a:b]
                 for t, off in self.columns:
-                    got = index.get(t)
-                    index[t] = (lg, start + off) if got is None else (
-                        np.concatenate([got[0], lg]), np.concatenate([got[1], start + off]))
-            self.bag.write_chunk(b''.join(pieces), index)
+                    ls, os_ = index.setdefault(t, ([], []))
+                    ls.append(lg)
+                    os_.append(start + off)
+            self.bag.write_chunk(b''.join(pieces), {
+                t: (np.concatenate(ls), np.concatenate(os_)) for t, (ls, os_) in index.items()})
             a, i = b, j
             if a >= m and i >= len(recs):
                 break
@@ -2156,9 +2142,7 @@ class EstimateSummary:
 
 #: sample-filter steps from which the offline path loads numba's compiled loop (≈ 0.6 s
 #: to import and load, in the pipeline process if there is one) instead of the generated
-#: scalar loop (≈ 2.5–5 µs per step).  A pipeline process that ``sandwich estimate``
-#: forked at its start (:func:`worker.prestart`) has loaded numba beside the start-up and
-#: takes its loop whatever the length (:class:`_PipelineRunner`)
+#: scalar loop (≈ 2.5 µs per step)
 NUMBA_BAG_STEPS = 300_000
 
 
@@ -2217,10 +2201,8 @@ def estimate_bag(
     chunks (:class:`_BulkMcap`).  ``parallel`` (default: on Linux with two or more CPUs,
     for :data:`PARALLEL_MIN_SAMPLES` samples or more) runs the pipelines in a forked
     process beside the reading and writing (:class:`_PipelineRunner`; the same calls, so
-    the same numbers): the one ``sandwich estimate`` forked at its start if there is one
-    (:func:`worker.prestart`; it imports numba meanwhile, the blocks read until then are
-    held), else one forked here.  ``bulk=False`` is the message-by-message reference.
-    ``info``: the source's :func:`bag_info`, if the caller has it already.
+    the same numbers).  ``bulk=False`` is the message-by-message reference.  ``info``:
+    the source's :func:`bag_info`, if the caller has it already.
     """
     if not filters:
         msg = 'filter: expected at least one'
@@ -2428,99 +2410,73 @@ class _EstimateRows:
 PARALLEL_MIN_SAMPLES = 4000
 
 
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def _parallel_default(samples: int) -> bool:
-    """Fork only where it is cheap and safe (:func:`worker.can_fork`: Linux, two CPUs, no
-    other Python thread running here), for :data:`PARALLEL_MIN_SAMPLES` samples or more."""
-    return samples >= PARALLEL_MIN_SAMPLES and worker.can_fork()
+    """Fork only where it is cheap and safe: Linux, two CPUs, no other Python thread
+    running here (a host with threads, e.g. a ROS executor, keeps everything in-process)."""
+    import threading
+
+    return (sys.platform.startswith('linux') and _usable_cpus() >= 2
+            and samples >= PARALLEL_MIN_SAMPLES and threading.active_count() == 1)
 
 
-#: samples of input the offline estimate holds while its early pipeline process gets ready
-#: (24 bytes each: 6 MB), read ahead rather than filtered here (see :class:`_PipelineRunner`)
-HOLD_SAMPLES = 250_000
-
-#: seconds a block that would run here waits for the early pipeline process first (about
-#: three times what the scalar loop takes for a block here), and in all: beyond, the
-#: process is ended and everything runs here
-READY_WAIT_S = 0.05
-READY_GIVE_UP_S = 2.0
+def _pipeline_worker(pipes: dict[str, EstimationPipeline], jobs: Any, results: Any,
+                     numba: bool) -> None:
+    """The forked process of :class:`_PipelineRunner`: blocks in, batches out, then the
+    pipelines themselves (their counters and filter state) when the input ends."""
+    try:
+        if numba:
+            fast.have_numba()             # loaded: the whole-sequence runs take its loop
+        while True:
+            job = jobs.get()
+            if job is None:
+                results.put(('done', pipes))
+                return
+            stamp, u, vel, diag_at = job
+            results.put(('batches', [p.process_many(stamp, u, vel, snapshots=diag_at)
+                                     for p in pipes.values()]))
+    except BaseException as err:  # noqa: BLE001 - everything goes back to the parent
+        results.put(('error', f'{type(err).__name__}: {err}'))
 
 
 class _PipelineRunner:
     """:meth:`EstimationPipeline.process_many` of every pipeline, a block at a time, here
     or (``parallel``) in a forked child process, so that the filters run beside the
-    reading and writing: the same calls on the same samples in the same order, so the
-    same batches.
+    reading and writing: the same calls on the same samples, so the same batches.
 
     :meth:`submit` hands a block over and returns the blocks finished by then, in order
-    (at most ``ahead`` are in the child at a time, and at most two come back per call, so
-    memory stays bounded); :meth:`drain` yields the rest; :meth:`finish` gives the
-    pipelines (the child's, with their counters).
-
-    Where the command forked the child at its start (:func:`worker.prestart`), the child
-    is still importing numba when the first blocks come: they are held (up to
-    :data:`HOLD_SAMPLES`, beyond which the oldest run here), and once the child reports
-    ready the pipelines go to it with their state (pickled), then the held blocks; it runs
-    numba's loop (the same numbers as the scalar loop here).  A child that fails before
-    that is ended, and everything runs here.  At the end of the input the held blocks run
-    here one by one until the child is ready, each after waiting :data:`READY_WAIT_S` for
-    it; after :data:`READY_GIVE_UP_S` of such waits in all the child is ended.
+    (at most ``ahead`` are in the child at a time, so memory stays bounded); :meth:`drain`
+    the rest; :meth:`finish` the pipelines (the child's, with their counters).
     """
 
     def __init__(self, pipes: dict[str, EstimationPipeline], parallel: bool, ahead: int = 3,
                  *, numba: bool = False) -> None:
         self.pipes = pipes
         self.ahead = ahead
-        self._pending: deque[Any] = deque()   # meta of the blocks sent to the child
-        self._waiting: deque[tuple[Any, tuple[Any, ...]]] = deque()   # (meta, job) not sent
-        self._held = 0                          # samples in _waiting
-        self._waited = 0.0                      # seconds waited for the early child
+        self._pending: deque[Any] = deque()
         self._proc: Any = None
-        self._early = worker.take() if parallel else None
-        if not parallel:
-            worker.stop()                 # an early pipeline process is not needed
-        if self._early is None and parallel:
+        if numba and not parallel:
+            fast.have_numba()             # loaded: the whole-sequence runs take its loop
+        if parallel:
             import multiprocessing
 
             ctx = multiprocessing.get_context('fork')
             self._jobs = ctx.Queue()       # put() returns at once (a feeder thread sends)
             self._results = ctx.Queue()
-            self._proc = ctx.Process(target=worker.serve,
+            self._proc = ctx.Process(target=_pipeline_worker,
                                      args=(pipes, self._jobs, self._results, numba),
                                      name='sandwich-pipelines', daemon=True)
             self._proc.start()
-        elif numba and not parallel:
-            fast.have_numba()             # loaded: the whole-sequence runs take its loop
 
     @property
     def parallel(self) -> bool:
         return self._proc is not None
-
-    def _adopt(self, wait: float = 0.0) -> None:
-        """If the early child reports ready (within ``wait`` seconds), the pipelines go to it."""
-        import queue
-
-        early = self._early
-        if early is None:
-            return
-        try:
-            kind, value = early.results.get(timeout=wait) if wait else early.results.get_nowait()
-        except queue.Empty:
-            if not early.proc.is_alive():
-                self._drop_early()
-            return
-        if kind != 'ready':               # it failed: everything stays here
-            self._drop_early()
-            return
-        self._early = None
-        self._proc, self._jobs, self._results = early.proc, early.jobs, early.results
-        self._jobs.put((self.pipes, bool(value)))
-
-    def _drop_early(self) -> None:
-        early, self._early = self._early, None
-        if early is not None:
-            with contextlib.suppress(Exception):
-                early.proc.terminate()
-                early.proc.join(timeout=5)
 
     def _get(self) -> Any:
         import queue
@@ -2538,68 +2494,28 @@ class _PipelineRunner:
                 raise BagError(msg)
             return kind, value
 
-    def _here(self) -> tuple[Any, list[Batch]]:
-        """The oldest waiting block, run in this process."""
-        meta, (stamp, u, vel, diag_at) = self._waiting.popleft()
-        self._held -= len(stamp)
-        return meta, [p.process_many(stamp, u, vel, snapshots=diag_at)
-                      for p in self.pipes.values()]
-
-    def _send(self) -> None:
-        """Waiting blocks to the child, up to ``ahead`` there."""
-        while self._waiting and len(self._pending) < self.ahead:
-            meta, job = self._waiting.popleft()
-            self._held -= len(job[0])
-            self._jobs.put(job)
-            self._pending.append(meta)
-
-    def _step(self, limit: int) -> list[tuple[Any, list[Batch]]]:
-        """Finished blocks, in order, at most ``limit`` (``limit=0``, at the end: one, and
-        any block may run here): from the child once ``ahead`` blocks are there, or run
-        here (in-process, or while an early child is not ready: the oldest block beyond
-        :data:`HOLD_SAMPLES`, after waiting :data:`READY_WAIT_S` for the child)."""
-        most = limit or 1
-        done: list[tuple[Any, list[Batch]]] = []
-        self._adopt()
-        while self._early is not None and self._waiting and len(done) < most and (
-                self._held > HOLD_SAMPLES or not limit):
-            t0 = time.monotonic()
-            self._adopt(READY_WAIT_S)
-            self._waited += time.monotonic() - t0
-            if self._early is None:
-                break
-            if self._waited > READY_GIVE_UP_S:
-                self._drop_early()
-            done.append(self._here())
-        if self._early is not None:       # the rest held
-            return done
-        if self._proc is None:
-            while self._waiting and len(done) < most:
-                done.append(self._here())
-            return done
-        self._send()
-        while self._pending and len(done) < most and (len(self._pending) >= self.ahead
-                                                      or not limit):
-            done.append((self._pending.popleft(), self._get()[1]))
-            self._send()
-        return done
-
     def submit(self, meta: Any, stamp: np.ndarray, u: np.ndarray, vel: np.ndarray,
                diag_at: list[int]) -> list[tuple[Any, list[Batch]]]:
-        self._waiting.append((meta, (stamp, u, vel, diag_at)))
-        self._held += len(stamp)
-        return self._step(2)
+        if self._proc is None:
+            return [(meta, [p.process_many(stamp, u, vel, snapshots=diag_at)
+                            for p in self.pipes.values()])]
+        self._jobs.put((stamp, u, vel, diag_at))
+        self._pending.append(meta)
+        done = []
+        while len(self._pending) >= self.ahead:
+            done.append((self._pending.popleft(), self._get()[1]))
+        return done
 
-    def drain(self) -> Iterator[tuple[Any, list[Batch]]]:
-        """The blocks not yet returned, in order, one at a time."""
-        while self._waiting or self._pending:
-            yield from self._step(0)
+    def drain(self) -> list[tuple[Any, list[Batch]]]:
+        done = []
+        while self._pending:
+            done.append((self._pending.popleft(), self._get()[1]))
+        return done
 
     def finish(self) -> dict[str, EstimationPipeline]:
         """The pipelines after the last block (the child's own, sent back; it then ends)."""
-        assert not self._waiting and not self._pending, 'finish() before drain()'
-        self._drop_early()
         if self._proc is not None:
+            self.drain()
             self._jobs.put(None)
             kind, pipes = self._get()
             assert kind == 'done'
@@ -2610,7 +2526,6 @@ class _PipelineRunner:
 
     def close(self) -> None:
         """Stop the child if it still runs (after an error)."""
-        self._drop_early()
         proc, self._proc = self._proc, None
         if proc is not None:
             with contextlib.suppress(Exception):
@@ -2637,9 +2552,7 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
     stream_in = JointStream(source, info, name, joint, fast=fast_read)
     total = info.topics[name].count
     jname = stream_in.joint
-    # numba's loop costs ≈ 0.5 s to import and load, the scalar loop ≈ 5 µs per step (a
-    # pipeline process forked at the command's start takes numba's loop anyway: it has
-    # imported numba beside the start-up, and the blocks before run here)
+    # numba's loop costs ≈ 0.6 s to import and load, the scalar loop ≈ 2.5 µs per step
     runner = _PipelineRunner(pipes, parallel, numba=not smooth and (
         total * len(spaces) >= NUMBA_BAG_STEPS))
     k0 = 0                        # samples handed over so far
@@ -2691,14 +2604,10 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
                 # the latest stamp so far (stamps go back where the pipelines restarted)
                 latest = np.maximum.accumulate(logs) if diag_at and len(logs) else logs
                 inserts = []
-                # per /diagnostics point: the rows up to its sample, the latest stamp by then
-                qs = np.searchsorted(ref.index, diag_at, side='right').tolist() if diag_at else []
-                upto = latest[np.maximum(np.asarray(qs, dtype=np.int64) - 1, 0)].tolist() if (
-                    len(latest)) else [0] * len(qs)
                 for j, p in enumerate(diag_at):
-                    q = qs[j]
+                    q = int(np.searchsorted(ref.index, p, side='right'))
                     if q:
-                        last_stamp = max(last_stamp, upto[j])
+                        last_stamp = max(last_stamp, int(latest[q - 1]))
                     if last_stamp:
                         inserts.append((q, topics.DIAGNOSTICS, last_stamp, cdr.diagnostic_array(
                             last_stamp, [diagnostic_status(ns, b.snapshots[j], jname)
@@ -2827,8 +2736,6 @@ def chi2_quantile(p: float, dof: int) -> float:
     if dof < 1:
         msg = f'dof: expected an integer ≥ 1, found {dof}'
         raise ValueError(msg)
-    import statistics                     # imported here: not a cost of every command
-
     nd = statistics.NormalDist()
     if dof == 1:
         return nd.inv_cdf((1.0 + p) / 2.0) ** 2

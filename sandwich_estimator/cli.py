@@ -192,29 +192,18 @@ def _load_commands(argv: Sequence[str] | None = None) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    words = list(sys.argv[1:] if argv is None else argv)
-    # `estimate` forks its pipeline process before anything else is imported (worker.py)
-    early = bool(words) and words[0] == 'estimate'
-    if early:
-        from . import worker
-
-        worker.prestart(words)
+    _load_commands(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
     try:
-        _load_commands(words)
-        args = build_parser().parse_args(argv)
-        try:
-            code: int = args.func(args)
-        except SandwichError as err:
-            print(f'ERROR: {err}', file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            return 130
-        except BrokenPipeError:
-            return 0
-        return code
-    finally:
-        if early:
-            worker.stop()
+        code: int = args.func(args)
+    except SandwichError as err:
+        print(f'ERROR: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+    return code
 
 
 if __name__ == '__main__':

@@ -1006,31 +1006,6 @@ def have_numba() -> bool:
     return numba_loop() is not None
 
 
-def _warm_up(x: np.ndarray) -> float:
-    """A trivial loop for :func:`warm_numba` to compile (once, cached on disk) and call."""
-    s = 0.0
-    for k in range(x.shape[0]):
-        s += x[k]
-    return s
-
-
-def warm_numba() -> bool:
-    """Import numba and set up what its first compiled call sets up (its typing and target
-    registries, its runtime: ≈ 0.2 s, most of what loading a cached loop costs) by calling
-    a trivial loop, so that a whole-sequence run then only loads its own loop; whether
-    numba is usable.  It does not make ``run_sequence`` take numba (:func:`have_numba` does)."""
-    if _numba_disabled():
-        return False
-    try:
-        import numba
-    except ImportError:
-        return False
-    if 'warm' not in _NUMBA:
-        _NUMBA['warm'] = numba.njit(cache=True, nogil=True)(_warm_up)
-    _NUMBA['warm'](np.zeros(1))
-    return True
-
-
 # --------------------------------------------------------------------------- whole sequences
 
 

@@ -522,9 +522,6 @@ class EstimationPipeline:
         if extra:
             return self._with_extra(idx, extra, stamps, out_x, out_P, out_z, out_v, out_nu,
                                     out_S, out_upd, out_rej, out_p, taken)
-        if idx.shape[0] == N:             # an estimate for every sample: the arrays made here
-            return Batch(idx, stamps.copy(), out_x, out_P, out_z, out_v, out_nu, out_S, out_upd,
-                         out_rej, taken, out_p)
         return Batch(idx, stamps[idx], out_x[idx], out_P[idx], out_z[idx], out_v[idx],
                      out_nu[idx], out_S[idx], out_upd[idx], out_rej[idx], taken,
                      None if out_p is None else out_p[idx])
