@@ -375,6 +375,17 @@ def _c_runner(fn: Any, spec: Any, mode: str, x0: np.ndarray, P0: np.ndarray, o0:
     return call
 
 
+def _c_mkf(fn: Any, model: Any, u: np.ndarray, y: np.ndarray) -> Callable[[], Any]:
+    """The C loop's mkf run over ``u``, ``y`` from the model's prior (:func:`_c_runner`)."""
+    from .fast import c1_dot
+    from .filters import SwitchedKalmanFilter
+
+    est = SwitchedKalmanFilter(model, 'mkf')
+    P0 = np.triu(est.P0) + np.triu(est.P0, 1).T
+    return _c_runner(fn, est._spec, 'mkf', est.x0, P0, c1_dot(est._spec, est.x0),
+                     np.ascontiguousarray(u), np.ascontiguousarray(y))
+
+
 # --------------------------------------------------------------------------- sections
 
 
@@ -606,10 +617,7 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
     if isinstance(c_fn, str):
         rows.append(_missing('sequence', 'mkf run, C loop -O3 (peer)', 'us/step', c_fn))
     else:
-        est = SwitchedKalmanFilter(model, 'mkf')
-        P0 = np.triu(est.P0) + np.triu(est.P0, 1).T
-        call = _c_runner(c_fn, est._spec, 'mkf', est.x0, P0, fast.c1_dot(est._spec, est.x0),
-                         np.ascontiguousarray(u), np.ascontiguousarray(y))
+        call = _c_mkf(c_fn, model, u, y)
         cands['mkf run, C loop -O3 (peer)'] = per_step(call, N)
         ref = SwitchedKalmanFilter(model, 'mkf', reference=True).run(u[:n_ref], y[:n_ref])
         got = call()
@@ -627,12 +635,8 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
             cands[f'mkf run, numba generic loop, orders {n1}+{n2}'] = per_step(
                 runner('mkf', 'numba-generic', N_o, m, seq), N_o)
             if not isinstance(c_fn, str):             # the C peer for the same orders
-                e_o = SwitchedKalmanFilter(m, 'mkf')
-                call_o = _c_runner(c_fn, e_o._spec, 'mkf', e_o.x0,
-                                   np.triu(e_o.P0) + np.triu(e_o.P0, 1).T,
-                                   fast.c1_dot(e_o._spec, e_o.x0),
-                                   np.ascontiguousarray(seq[0]), np.ascontiguousarray(seq[1]))
-                cands[f'mkf run, C loop -O3, orders {n1}+{n2}'] = per_step(call_o, N_o)
+                cands[f'mkf run, C loop -O3, orders {n1}+{n2}'] = per_step(
+                    _c_mkf(c_fn, m, seq[0], seq[1]), N_o)
     # the estimators beyond the paper: their run is a loop over step (no compiled loop)
     from .filters import make_estimator
 

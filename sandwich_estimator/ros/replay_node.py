@@ -2,7 +2,8 @@
 
 The bag (rosbag2 directory or .mcap, read with :mod:`sandwich_estimator.bags`) is read
 through once at start (a damaged bag is refused then), and streamed from the file on each
-pass, so memory does not grow with the bag (:class:`ReplaySource`); each message is published as its serialised CDR bytes (no re-encoding) on its
+pass, so memory does not grow with the bag (:class:`ReplaySource`); each message is
+published as its serialised CDR bytes (no re-encoding) on its
 recorded topic, at ``t_wall = t_start + (t_log − t_first) / rate``.  Parameters:
 
 - ``bag`` (string, required): the bag;
