@@ -17,5 +17,10 @@ venv_install() {
     local start=$SECONDS
     pip_quiet install -q --upgrade pip
     pip_quiet install -q -e ".[$1]"
+    # the package's bytecode, as a plain `pip install .` compiles it at install time: with
+    # PYTHONDONTWRITEBYTECODE=1 in the environment (as on this machine) an editable install
+    # would otherwise be compiled from source by every process that imports it (≈ 80 ms per
+    # `sandwich` command or node start; a stale file after an edit is simply recompiled)
+    .venv/bin/python -m compileall -q sandwich_estimator
     echo "    done in $((SECONDS - start)) s"
 }
