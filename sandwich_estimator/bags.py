@@ -2199,7 +2199,8 @@ def estimate_bag(
     per sample), the messages built as rows of MCAP records (:class:`cdr.RecordRows`)
     with the very bytes of :func:`joint_state` and the others, and written as whole
     chunks (:class:`_BulkMcap`).  ``parallel`` (default: on Linux with two or more CPUs,
-    for :data:`PARALLEL_MIN_SAMPLES` samples or more) runs the pipelines in a forked
+    for :data:`PARALLEL_MIN_SAMPLES` samples or more, unless every filter runs in the C
+    loop, :func:`_compiled_in_c`) runs the pipelines in a forked
     process beside the reading and writing (:class:`_PipelineRunner`; the same calls, so
     the same numbers).  ``bulk=False`` is the message-by-message reference.  ``info``:
     the source's :func:`bag_info`, if the caller has it already.
@@ -2242,7 +2243,7 @@ def estimate_bag(
     name = find_joint_states_topic(info, topic)
     total = info.topics[name].count
     if parallel is None:
-        parallel = _parallel_default(total)
+        parallel = _parallel_default(total, model, list(spaces.values()))
     for fast_read in (True, False):
         try:
             return _estimate_bulk(source, Path(out), info, name, model, spaces, pconf, custom,
@@ -2417,13 +2418,28 @@ def _usable_cpus() -> int:
         return os.cpu_count() or 1
 
 
-def _parallel_default(samples: int) -> bool:
-    """Fork only where it is cheap and safe: Linux, two CPUs, no other Python thread
-    running here (a host with threads, e.g. a ROS executor, keeps everything in-process)."""
+def _compiled_in_c(model: SandwichModel, filters: Collection[str]) -> bool:
+    """Whether every filter runs its sequences in the C loop (:mod:`.cloop`, the switched
+    KFs up to :data:`fast.MAX_SCALAR_ORDER` states, where it can be built): ≈ 0.35 µs per
+    step at 4 states, so little that a pipeline process no longer pays for its hand-over
+    (measured on a 1 h bag: 0.68 s in one process against 0.74 s with the fork)."""
+    from . import cloop
+    from .filters import SwitchedKalmanFilter
+
+    return (bool(filters) and all(f in SwitchedKalmanFilter.MODES for f in filters)
+            and model.n <= fast.MAX_SCALAR_ORDER and cloop.loop() is not None)
+
+
+def _parallel_default(samples: int, model: SandwichModel | None = None,
+                      filters: Collection[str] = ()) -> bool:
+    """Fork only where it pays and is safe: Linux, two CPUs, no other Python thread
+    running here (a host with threads, e.g. a ROS executor, keeps everything in-process),
+    and filters that are not all in the C loop (:func:`_compiled_in_c`)."""
     import threading
 
     return (sys.platform.startswith('linux') and _usable_cpus() >= 2
-            and samples >= PARALLEL_MIN_SAMPLES and threading.active_count() == 1)
+            and samples >= PARALLEL_MIN_SAMPLES and threading.active_count() == 1
+            and not (model is not None and _compiled_in_c(model, filters)))
 
 
 def _pipeline_worker(pipes: dict[str, EstimationPipeline], jobs: Any, results: Any,
@@ -2554,7 +2570,7 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
     jname = stream_in.joint
     # numba's loop costs ≈ 0.6 s to import and load, the scalar loop ≈ 2.5 µs per step
     runner = _PipelineRunner(pipes, parallel, numba=not smooth and (
-        total * len(spaces) >= NUMBA_BAG_STEPS))
+        total * len(spaces) >= NUMBA_BAG_STEPS) and not _compiled_in_c(model, spaces.values()))
     k0 = 0                        # samples handed over so far
 
     def feed(blk: JointBlock) -> list[tuple[tuple[int, list[int]], list[Batch]]]:

@@ -5,8 +5,9 @@ Sections (each a list of rows with median, spread and ratios):
 * ``step``     per-sample cost of each estimator's step-by-step path (what the node calls),
   against FilterPy's ``KalmanFilter`` and a hand-written numpy Joseph step on the same
   linear model, and the pipeline the node wraps around it;
-* ``sequence`` whole-sequence cost per sample (what bag processing calls), numba and the
-  pure-Python fallback, against the numpy reference and a C loop compiled here with ``cc``;
+* ``sequence`` whole-sequence cost per sample (what bag processing calls): numba, the C
+  loop (the ``c`` backend, :mod:`.cloop`) and the pure-Python fallback, against the numpy
+  reference and the same C loop built for speed here (``cc -O3 -march=native``, the peer);
 * ``batch``    Monte Carlo: cost per filter-step for a batch of 1000 runs;
 * ``bag``      offline throughput of ``sandwich estimate`` on a one-hour bag it writes, against
   rosbags' own read + deserialize of that bag;
@@ -27,7 +28,6 @@ FilterPy, numba and a C compiler are optional: a missing one gives a row "not me
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import math
 import os
@@ -217,160 +217,44 @@ def _filterpy(model: Any) -> tuple[Callable[[float, float], None], Any] | str:
     return step, kf
 
 
-C_LOOP = r'''
-#include <math.h>
-/* The whole-sequence loop of sandwich_estimator.fast._kernel_loop, in C. */
-void run(int mode, int n, int n1, const double *A, const double *B, const double *C,
-         const double *C1, const double *B22, const double *eta1, const double *eta3,
-         const double *Q, double R, double m1, double m2, double D1, double D2,
-         double *x, double *P, double *opv, int N, const double *U, const double *Y,
-         const long *TZ, const double *TV, double *ox, double *oP, long *oz, double *ov,
-         double *onu, double *oS, unsigned char *oupd)
-{
-    double h[64], K[64], g[64], xn[64], acc[64], T[64 * 64], G[64 * 64];
-    static double AT[4 * 64 * 64];     /* AT[z][l][j] = A_z[j][l] in row j's structural range */
-    double op = opv[0], vp = opv[1];
-    for (int z = 0; z < 4; ++z) {
-        int lo2 = z == 2 ? n1 : 0;
-        for (int i = 0; i < n * n; ++i) AT[z * n * n + i] = 0.0;
-        for (int j = 0; j < n; ++j) {
-            int lo = j >= n1 ? lo2 : 0, hi = j < n1 ? n1 : n;
-            for (int l = lo; l < hi; ++l) AT[(z * n + l) * n + j] = A[(z * n + j) * n + l];
-        }
-    }
-    for (int k = 0; k < N; ++k) {
-        double u = U[k], y = Y[k];
-        int have = (y - y == 0.0), doit = have;
-        if (mode == 1 && have) {
-            double o = 0.0;
-            for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
-            double d = o - op;
-            if (o > vp / m1 + D1 && d >= 0.0) doit = 0;
-            else if (o < vp / m2 - D2 && d < 0.0) doit = 0;
-        }
-        for (int i = 0; i < n; ++i) h[i] = 0.0;
-        for (int j = n1; j < n; ++j)
-            for (int i = 0; i < n; ++i) h[i] += C[j] * P[j * n + i];
-        double s = 0.0;
-        for (int i = n1; i < n; ++i) s += C[i] * h[i];
-        double S = s + R, cx = 0.0, nu;
-        for (int j = n1; j < n; ++j) cx += C[j] * x[j];
-        if (doit) {
-            for (int i = 0; i < n; ++i) K[i] = h[i] / S;
-            nu = y - cx;
-            for (int i = 0; i < n; ++i) x[i] = x[i] + K[i] * nu;
-            for (int i = 0; i < n; ++i)
-                for (int j = 0; j < n; ++j) T[i * n + j] = P[i * n + j] - K[i] * h[j];
-            for (int i = 0; i < n; ++i) g[i] = 0.0;
-            for (int j = n1; j < n; ++j)
-                for (int i = 0; i < n; ++i) g[i] += C[j] * (P[j * n + i] - K[i] * h[j]);
-            for (int i = 0; i < n; ++i) {
-                double r = R * K[i];
-                for (int j = i; j < n; ++j) P[i * n + j] = T[i * n + j] - g[i] * K[j] + r * K[j];
-            }
-            for (int i = 0; i < n; ++i)
-                for (int j = 0; j < i; ++j) P[i * n + j] = P[j * n + i];
-        } else {
-            nu = have ? y - cx : NAN;
-        }
-        for (int i = 0; i < n; ++i) ox[k * n + i] = x[i];
-        for (int i = 0; i < n * n; ++i) oP[(long)k * n * n + i] = P[i];
-        onu[k] = nu; oS[k] = S; oupd[k] = (unsigned char)doit;
-        double o = 0.0, v, vpe = 0.0;
-        long z;
-        for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
-        if (mode == 2) { z = 0; v = o; }
-        else if (mode == 3) {
-            z = TZ[k]; vpe = TV[k];
-            v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe);
-        } else {
-            double d = o - op;
-            vpe = vp;
-            if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); }
-            else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); }
-            else { z = 2; v = vp; }
-        }
-        oz[k] = z; ov[k] = v;
-        const double *Az = A + z * n * n;
-        int lo2 = z == 2 ? n1 : 0;
-        for (int i = 0; i < n; ++i) {
-            int lo = i >= n1 ? lo2 : 0, hi = i < n1 ? n1 : n;
-            double t = 0.0, b;
-            for (int j = lo; j < hi; ++j) t += Az[i * n + j] * x[j];
-            if (i < n1) b = B[i] * u;
-            else if (z == 1) b = eta1[i - n1];
-            else if (z == 3) b = eta3[i - n1];
-            else if (z == 2) b = B22[i - n1] * vpe;
-            else b = 0.0;
-            xn[i] = t + b;
-            for (int l = 0; l < n; ++l) G[i * n + l] = 0.0;
-            for (int j = lo; j < hi; ++j)
-                for (int l = 0; l < n; ++l) G[i * n + l] += Az[i * n + j] * P[j * n + l];
-        }
-        for (int i = 0; i < n; ++i) x[i] = xn[i];
-        const double *ATz = AT + z * n * n;
-        for (int i = 0; i < n; ++i) {
-            for (int j = i; j < n; ++j) acc[j] = 0.0;
-            for (int l = 0; l < n; ++l)
-                for (int j = i; j < n; ++j) acc[j] += ATz[l * n + j] * G[i * n + l];
-            for (int j = i; j < n; ++j) {
-                double e = acc[j] + Q[i * n + j];
-                P[i * n + j] = e; P[j * n + i] = e;
-            }
-        }
-        op = o; vp = v;
-    }
-    opv[0] = op; opv[1] = vp;
-}
-'''
+#: the C peer's build: the package's C loop (:mod:`.cloop`, the same source) as a C
+#: programmer would build it for speed, FMA contraction allowed
+C_PEER_FLAGS = ('-O3', '-march=native', '-shared', '-fPIC')
 
 
 def _c_loop(tmp: Path) -> Callable[..., Any] | str:
     """The C loop compiled with ``cc -O3 -march=native``; or the reason it is missing."""
-    cc = shutil.which('cc') or shutil.which('gcc') or shutil.which('clang')
+    from . import cloop
+
+    cc = cloop.compiler()
     if cc is None:
         return 'no C compiler (cc) on PATH'
-    src = tmp / 'loop.c'
-    lib = tmp / 'loop.so'
-    src.write_text(C_LOOP)
+    lib = tmp / 'loop_peer.so'
     try:
-        subprocess.run([cc, '-O3', '-march=native', '-shared', '-fPIC', '-o', str(lib), str(src)],
-                       check=True, capture_output=True, timeout=120)
-        so = ctypes.CDLL(str(lib))
+        cloop.build(cc, lib, C_PEER_FLAGS)
+        return cloop.load(lib)
     except (subprocess.SubprocessError, OSError) as err:
         return f'cc failed: {err}'
-    fn = so.run
-    fn.restype = None
-    return fn
 
 
 def _c_runner(fn: Any, spec: Any, mode: str, x0: np.ndarray, P0: np.ndarray, o0: float,
               u: np.ndarray, y: np.ndarray) -> Callable[[], Any]:
     from .fast import MODE_CODES
 
-    D = ctypes.c_double
     n = spec.n
     N = len(u)
-    ptr = np.ctypeslib.as_ctypes
-    A = np.ascontiguousarray(spec.A)
-    consts = [np.ascontiguousarray(a, dtype=float) for a in
-              (spec.B, spec.C, spec.C1, spec.B22, spec.eta1, spec.eta3, spec.Q)]
     tz = np.zeros(N, dtype=np.int64)
     tv = np.zeros(N)
     out = {'x': np.empty((N, n)), 'P': np.empty((N, n, n)), 'z': np.empty(N, dtype=np.int64),
            'v': np.empty(N), 'nu': np.empty(N), 'S': np.empty(N),
-           'upd': np.empty(N, dtype=np.uint8)}
+           'upd': np.empty(N, dtype=np.bool_)}
 
     def call() -> dict[str, np.ndarray]:
         x = x0.copy()
         P = P0.copy()
-        opv = np.array([o0, 0.0])
-        fn(ctypes.c_int(MODE_CODES[mode]), ctypes.c_int(n), ctypes.c_int(spec.n1), ptr(A),
-           *[ptr(c) for c in consts[:6]], ptr(consts[6]), D(spec.R), D(spec.m1), D(spec.m2),
-           D(spec.D1), D(spec.D2), ptr(x), ptr(P), ptr(opv), ctypes.c_int(N), ptr(u), ptr(y),
-           tz.ctypes.data_as(ctypes.POINTER(ctypes.c_long)), ptr(tv), ptr(out['x']),
-           ptr(out['P']), out['z'].ctypes.data_as(ctypes.POINTER(ctypes.c_long)),
-           ptr(out['v']), ptr(out['nu']), ptr(out['S']), ptr(out['upd']))
+        fn(MODE_CODES[mode], spec.A, spec.B, spec.C, spec.C1, spec.B22, spec.eta1, spec.eta3,
+           spec.Q, spec.R, spec.m1, spec.m2, spec.D1, spec.D2, spec.n1, x, P, o0, 0.0, u, y,
+           tz, tv, out['x'], out['P'], out['z'], out['v'], out['nu'], out['S'], out['upd'])
         return out
     return call
 
@@ -578,6 +462,9 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
     rows: list[Row] = []
     cands: dict[str, Callable[[], float]] = {}
     numba_ok = fast.have_numba()
+    from . import cloop
+
+    c_ok = cloop.loop() is not None
 
     def per_step(fn: Callable[[], Any], count: int) -> Callable[[], float]:
         def run() -> float:
@@ -610,6 +497,11 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
             for what in ('numba loop', 'numba generic loop'):
                 rows.append(_missing('sequence', f'{mode} run, {what}', 'us/step',
                                      'numba not installed (pip install numba, the fast extra)'))
+        if c_ok:
+            cands[f'{mode} run, C loop (the c backend)'] = per_step(runner(mode, 'c', N), N)
+        else:
+            rows.append(_missing('sequence', f'{mode} run, C loop (the c backend)', 'us/step',
+                                 cloop.why_not() or 'not built'))
         cands[f'{mode} run, pure-Python fallback'] = per_step(runner(mode, 'scalar', n_fallback),
                                                               n_fallback)
         cands[f'{mode} run, numpy reference'] = per_step(runner(mode, 'reference', n_ref), n_ref)

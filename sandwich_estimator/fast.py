@@ -14,6 +14,9 @@ they are tested against (to 1e-12, ``reference=True``):
   whole sequence: :func:`unrolled_loop`, written out for the model's orders (up to
   :data:`MAX_UNROLLED_ORDER` states; compiled once, 1–25 s, then cached on disk), or
   :func:`_kernel_loop` for any orders.  Without numba, the scalar kernel's loop.
+* the same loop in C (:mod:`.cloop`, backend ``c``), built with the system's C compiler on
+  first use and loaded with ctypes in about a millisecond: what ``auto`` takes for long
+  sequences before numba is loaded (:func:`auto_backend`).
 * :func:`run_batch` — many independent runs (Monte Carlo): the numba loop per run, or
   numpy vectorised over the batch.
 
@@ -1028,17 +1031,42 @@ def _truth_arrays(mode: str, N: int, zones: Any, v_prev: Any) -> tuple[np.ndarra
     return tz, tv
 
 
+#: ``auto`` takes the C loop (:mod:`.cloop`) for sequences at least this long: loading it
+#: costs ≈ 1 ms once built (the first build on a machine ≈ 0.3 s), the scalar loop ≈ 2.5 µs
+#: per sample
+C_MIN_SAMPLES = 1000
+
+
+def auto_backend(spec: KernelSpec, N: int) -> str:
+    """The backend ``auto`` picks for ``N`` samples (every one gives the same numbers, bit
+    for bit): numba's loop once numba is loaded; else the C loop for ``C_MIN_SAMPLES`` or
+    more where it can be built; else numba for long sequences (its import, ≈ 1 s, pays off
+    only there); else the generated scalar loop."""
+    from . import cloop
+
+    loaded = _NUMBA.get('loop') is not None
+    if not loaded and N >= C_MIN_SAMPLES and spec.n <= cloop.MAX_STATES \
+            and cloop.loop() is not None:
+        return 'c'
+    if (N >= NUMBA_MIN_SAMPLES or loaded) and have_numba():
+        # compiling a loop for these orders takes 1–25 s once (then it is on disk)
+        cheap = spec.n <= 4 or N >= 1_000_000 or unrolled_ready(spec.n1, spec.n2)
+        return 'numba' if cheap else 'numba-generic'
+    return 'scalar'
+
+
 def run_sequence(spec: KernelSpec, mode: str, x: np.ndarray, P: np.ndarray, o_prev: float,
                  v_prev: float, u: np.ndarray, y: np.ndarray, *, zones: Any = None,
                  v_true_prev: Any = None, backend: str = 'auto',
                  scalar: ScalarKernel | None = None) -> SequenceOut:
     """Filter a whole sequence from the prior ``x``, ``P``, ``ô[k−1]``, ``v̂[k−1]``.
 
-    ``backend``: ``numba`` (the loop compiled for these orders, :func:`unrolled_loop`, up to
+    ``backend``: ``c`` (the loop in C, :mod:`.cloop`, built with the system's compiler),
+    ``numba`` (the loop compiled for these orders, :func:`unrolled_loop`, up to
     :data:`MAX_UNROLLED_ORDER` states, else the generic one), ``numba-generic`` (the compiled
     loop for any orders), ``scalar`` (the generated Python loop), ``python`` (the generic
-    loop uncompiled; slow, for tests), ``auto`` (numba for long sequences if available, else
-    scalar).  All give the same numbers bit for bit.  Inputs must be finite; NaN in ``y``
+    loop uncompiled; slow, for tests), ``auto`` (:func:`auto_backend`).  All give the same
+    numbers bit for bit.  Inputs must be finite; NaN in ``y``
     marks a missing measurement.  For the oracle, ``zones`` and ``v_true_prev`` are the true
     i_k and v[k−1] per sample.
     """
@@ -1052,14 +1080,7 @@ def run_sequence(spec: KernelSpec, mode: str, x: np.ndarray, P: np.ndarray, o_pr
         msg = f'zone: expected 1, 2 or 3, found {bad!r}'
         raise ValueError(msg)
     if backend == 'auto':
-        # the same numbers either way (bit for bit); numba's import (≈ 1 s) pays off only on
-        # long sequences, so short ones take the scalar loop until numba is loaded anyway
-        long_enough = N >= NUMBA_MIN_SAMPLES or _NUMBA.get('loop') is not None
-        backend = 'scalar'
-        if long_enough and have_numba():
-            # compiling a loop for these orders takes 1–25 s once (then it is on disk)
-            cheap = spec.n <= 4 or N >= 1_000_000 or unrolled_ready(spec.n1, spec.n2)
-            backend = 'numba' if cheap else 'numba-generic'
+        backend = auto_backend(spec, N)
     if backend == 'scalar':
         kern = scalar or ScalarKernel(spec, mode)
         rows = np.empty((N, run_row(n)))
@@ -1076,7 +1097,15 @@ def run_sequence(spec: KernelSpec, mode: str, x: np.ndarray, P: np.ndarray, o_pr
             innovation=rows[:, t + 2], innovation_var=rows[:, t + 3], updated=rows[:, t + 4] != 0.0)
         return SequenceOut(res, kern.state_x(s), kern.state_P(s), op, vp)
     loop: Callable[..., tuple[float, float]] | None
-    if backend in ('numba', 'numba-generic'):
+    if backend == 'c':
+        from . import cloop
+
+        loop = cloop.loop() if spec.n <= cloop.MAX_STATES else None
+        if loop is None:
+            why = cloop.why_not() or f'more than {cloop.MAX_STATES} states'
+            msg = f'backend c: {why}'
+            raise ConfigError(msg)
+    elif backend in ('numba', 'numba-generic'):
         loop = numba_loop()
         if backend == 'numba' and loop is not None:
             loop = unrolled_loop(spec.n1, spec.n2) or loop
@@ -1086,7 +1115,7 @@ def run_sequence(spec: KernelSpec, mode: str, x: np.ndarray, P: np.ndarray, o_pr
     elif backend == 'python':
         loop = _kernel_loop
     else:
-        msg = f'backend: expected auto, numba, numba-generic, scalar or python, found {backend!r}'
+        msg = f'backend: expected auto, c, numba, numba-generic, scalar or python, found {backend!r}'
         raise ConfigError(msg)
     xs = np.array(x, dtype=float)
     Ps = np.array(P, dtype=float)

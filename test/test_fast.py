@@ -15,7 +15,7 @@ import pickle
 import numpy as np
 import pytest
 
-from sandwich_estimator import fast
+from sandwich_estimator import cloop, fast
 from sandwich_estimator.errors import ConfigError
 from sandwich_estimator.filters import (
     FilterConfig,
@@ -31,6 +31,8 @@ from sandwich_estimator.plant import simulate
 MODES = SwitchedKalmanFilter.MODES
 HAVE_NUMBA = fast.have_numba()
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason='numba not importable')
+HAVE_CC = cloop.loop() is not None
+needs_cc = pytest.mark.skipif(not HAVE_CC, reason=f'no C loop: {cloop.why_not()}')
 TOL = 1e-12
 
 
@@ -140,7 +142,8 @@ def test_random_scenarios_exercise_every_branch() -> None:
 # --------------------------------------------------------------------------- whole sequences
 
 
-BACKENDS = ['scalar', 'python', pytest.param('numba-generic', marks=needs_numba)]
+BACKENDS = ['scalar', 'python', pytest.param('numba-generic', marks=needs_numba),
+            pytest.param('c', marks=needs_cc)]
 
 
 @pytest.mark.parametrize('backend', BACKENDS)
@@ -157,11 +160,13 @@ def test_run_sequence_backends_equal_reference(seed: int, mode: str, backend: st
     assert_runs_agree(out.result, want)
 
 
-@pytest.mark.parametrize('backend', ['python', pytest.param('numba-generic', marks=needs_numba)])
+@pytest.mark.parametrize('backend', ['python', pytest.param('numba-generic', marks=needs_numba),
+                                     pytest.param('c', marks=needs_cc)])
 @pytest.mark.parametrize('mode', MODES)
 def test_generic_loop_is_bit_identical_to_the_generated_code(mode: str, backend: str) -> None:
-    """The loop (any orders) does the generated code's operations in the same order."""
-    for seed in (3, 4):
+    """The loop (any orders; in Python, numba and C) does the generated code's operations in
+    the same order."""
+    for seed in ((3, 4) if backend != 'c' else range(3, 15)):
         m, u, y, sim = scenario(seed, 80)
         est = SwitchedKalmanFilter(m, mode)
         args = (est._spec, mode, est.x, est.P, est.o_prev, est.v_prev, u, y)
@@ -200,6 +205,55 @@ def test_filter_run_equals_reference_and_steps(mode: str, numba_allowed: bool,
         for k in range(30):
             r = stepper.step(float(u[k]), float(y[k]))
             np.testing.assert_array_equal(r.x, tail.x[k])
+
+
+@needs_cc
+@pytest.mark.parametrize('orders', [(6, 6), (1, 9), (2, 2)])
+def test_c_loop_is_bit_identical_at_higher_orders_and_long_runs(orders: tuple[int, int]) -> None:
+    """Beyond the scalar code's orders against the generic loop in Python; at the X axis's
+    orders over 20 000 samples against the generated code."""
+    m = load_model('xaxis') if orders == (2, 2) else random_model(11, *orders)
+    N = 20_000 if orders == (2, 2) else 60
+    m, u, y, sim = scenario(6, N, m)
+    for mode in MODES:
+        est = SwitchedKalmanFilter(m, mode)
+        args = (est._spec, mode, est.x, est.P, est.o_prev, est.v_prev, u, y)
+        kw = {'zones': sim.zone, 'v_true_prev': sim.v_prev, 'scalar': est._scalar}
+        a = fast.run_sequence(*args, backend='scalar' if orders == (2, 2) else 'python', **kw)
+        b = fast.run_sequence(*args, backend='c', **kw)
+        assert_runs_agree(b.result, a.result, exact=True)
+        np.testing.assert_array_equal(a.result.zone, b.result.zone)
+        np.testing.assert_array_equal(a.result.updated, b.result.updated)
+        np.testing.assert_array_equal(a.P, b.P)
+        assert (a.o_prev, a.v_prev) == (b.o_prev, b.v_prev)
+
+
+def test_auto_takes_the_c_loop_for_long_runs_and_falls_back_without_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    m = load_model('xaxis')
+    spec = SwitchedKalmanFilter(m, 'mkf')._spec
+    loaded = fast._NUMBA.get('loop') is not None
+    if HAVE_CC and not loaded:
+        assert fast.auto_backend(spec, fast.C_MIN_SAMPLES) == 'c'
+    assert fast.auto_backend(spec, fast.C_MIN_SAMPLES - 1) in ('scalar', 'numba')
+    monkeypatch.setenv('SANDWICH_NO_CC', '1')
+    assert cloop.loop() is None and cloop.why_not() == 'SANDWICH_NO_CC is set'
+    assert fast.auto_backend(spec, fast.C_MIN_SAMPLES) != 'c'
+    with pytest.raises(ConfigError, match='backend c: SANDWICH_NO_CC is set'):
+        fast.run_sequence(spec, 'mkf', m.x0, m.P0, 0.0, 0.0, np.zeros(3), np.zeros(3), backend='c')
+
+
+def test_a_c_loop_that_cannot_be_built_is_a_reason_not_an_error(
+        monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setattr(cloop, '_STATE', {})
+    monkeypatch.setenv('SANDWICH_CACHE_DIR', str(tmp_path))
+    monkeypatch.setenv('CC', 'false')                   # a "compiler" that always fails
+    assert cloop.loop() is None
+    assert 'could not be built' in (cloop.why_not() or '')
+    assert not list(tmp_path.rglob('*.so')) and not list(tmp_path.rglob('*.tmp*'))
+    monkeypatch.setattr(cloop, '_STATE', {})
+    monkeypatch.setenv('CC', 'no-such-compiler-here')
+    assert cloop.loop() is None and 'no C compiler' in (cloop.why_not() or '')
 
 
 @needs_numba

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 
-from sandwich_estimator import bags, cdr, fast
+from sandwich_estimator import bags, cdr, cloop, fast
 from sandwich_estimator.filters import FilterConfig
 from sandwich_estimator.model import load_model
 from sandwich_estimator.pipeline import BATCH_REJECTED, EstimationPipeline, PipelineConfig
@@ -664,10 +664,21 @@ def test_estimate_runs_the_pipelines_in_a_process_for_long_bags_only(tmp_path: P
     monkeypatch.setattr(bags, 'PARALLEL_MIN_SAMPLES', 1000)
     src = tmp_path / 'exp'
     bags.write_experiment(src, bags.SCENARIOS['paper_sim'], samples=1200)
-    bags.estimate_bag(src, tmp_path / 'o', model=bags.bag_info(src).model())
+    model = bags.bag_info(src).model()
+    # the mkf in the C loop stays in this process; without the C loop, and for a filter
+    # without it, a long bag forks
+    monkeypatch.setenv('SANDWICH_NO_CC', '1')
+    bags.estimate_bag(src, tmp_path / 'o', model=model)
+    monkeypatch.delenv('SANDWICH_NO_CC')
+    bags.estimate_bag(src, tmp_path / 'o1', model=model, filters=['mkf', 'mkf_aug'])
+    bags.estimate_bag(src, tmp_path / 'o3', model=model)
     bags.write_experiment(src, bags.SCENARIOS['paper_sim'], samples=900)
-    bags.estimate_bag(src, tmp_path / 'o2', model=bags.bag_info(src).model())
-    assert started == [bags._parallel_default(1200), False]
+    bags.estimate_bag(src, tmp_path / 'o2', model=bags.bag_info(src).model(),
+                      filters=['mkf', 'mkf_aug'])
+    linux2 = bags._parallel_default(1200)               # Linux, two CPUs, no other thread
+    assert started == [linux2, linux2, linux2 and not cloop.loop(), False]
+    assert bags._compiled_in_c(model, ['mkf', 'kf']) == (cloop.loop() is not None)
+    assert not bags._compiled_in_c(model, ['mkf', 'mkf_aug'])
 
 
 def test_bulk_writer_takes_single_messages_too(tmp_path: Path) -> None:

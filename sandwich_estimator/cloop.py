@@ -1,0 +1,282 @@
+"""The whole-sequence loop of :func:`fast._kernel_loop` in C, compiled with the system's C
+compiler on first use and loaded with :mod:`ctypes` (the ``c`` backend of
+:func:`fast.run_sequence`).
+
+It does the generated scalar code's floating-point operations in the same order, so its
+results are the scalar loop's and the numba loop's bit for bit: the source is compiled
+without ``-ffast-math`` and with ``-ffp-contract=off`` (no fused multiply-adds), and every
+sum runs in ascending index order from 0.0 as in ``_kernel_loop``.  What it buys is start-up:
+the shared object is built once (≈ 0.3 s with ``cc -O2``), cached beside the generated numba
+kernels (``SANDWICH_CACHE_DIR``), and then loads in about a millisecond, where numba takes
+≈ 0.7 s to import and load its loop; per step it costs ≈ 0.35 µs at 4 states (the
+generated Python loop ≈ 2.5 µs).
+
+Nothing here is required: without a C compiler (or with ``SANDWICH_NO_CC=1``) :func:`loop`
+is None and the callers take the numba or the pure-Python loop, with the same numbers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: the largest state dimension the C loop takes (its work vectors are on the stack)
+MAX_STATES = 64
+
+#: how the shared object is built: IEEE arithmetic as written (no -ffast-math, no FMA)
+FLAGS = ('-O2', '-ffp-contract=off', '-fno-fast-math', '-shared', '-fPIC')
+
+SOURCE = r'''
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+/* The whole-sequence loop of sandwich_estimator.fast._kernel_loop, in C: the same
+   operations in the same order (see there).  Returns 0, or -1 if out of memory. */
+int run(int mode, int n, int n1, const double *A, const double *B, const double *C,
+        const double *C1, const double *B22, const double *eta1, const double *eta3,
+        const double *Q, double R, double m1, double m2, double D1, double D2,
+        double *x, double *P, double *opv, int64_t N, const double *U, const double *Y,
+        const int64_t *TZ, const double *TV, int keepP, double *ox, double *oP, int64_t *oz,
+        double *ov, double *onu, double *oS, unsigned char *oupd)
+{
+    double h[64], K[64], g[64], xn[64], acc[64];
+    double *T = malloc(sizeof(double) * (size_t)(n * n * 2 + 4 * n * n));
+    if (!T) return -1;
+    double *G = T + n * n;
+    double *AT = G + n * n;   /* AT[z][l][j] = A_z[j][l] in row j's structural range, else 0 */
+    double op = opv[0], vp = opv[1];
+    for (int z = 0; z < 4; ++z) {
+        int lo2 = z == 2 ? n1 : 0;
+        for (int i = 0; i < n * n; ++i) AT[z * n * n + i] = 0.0;
+        for (int j = 0; j < n; ++j) {
+            int lo = j >= n1 ? lo2 : 0, hi = j < n1 ? n1 : n;
+            for (int l = lo; l < hi; ++l) AT[(z * n + l) * n + j] = A[(z * n + j) * n + l];
+        }
+    }
+    for (int64_t k = 0; k < N; ++k) {
+        double u = U[k], y = Y[k];
+        int have = (y - y == 0.0), doit = have;
+        if (mode == 1 && have) {                     /* the gate of eq. (14) on the prior */
+            double o = 0.0;
+            for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
+            double d = o - op;
+            if ((o > vp / m1 + D1 && d >= 0.0) || (o < vp / m2 - D2 && d < 0.0)) doit = 0;
+        }
+        for (int i = 0; i < n; ++i) h[i] = 0.0;      /* h = P C^T */
+        for (int j = n1; j < n; ++j)
+            for (int i = 0; i < n; ++i) h[i] += C[j] * P[j * n + i];
+        double s = 0.0;
+        for (int i = n1; i < n; ++i) s += C[i] * h[i];
+        double S = s + R, cx = 0.0, nu;
+        for (int j = n1; j < n; ++j) cx += C[j] * x[j];
+        if (doit) {
+            for (int i = 0; i < n; ++i) K[i] = h[i] / S;
+            nu = y - cx;
+            for (int i = 0; i < n; ++i) x[i] = x[i] + K[i] * nu;
+            for (int i = 0; i < n; ++i)
+                for (int j = 0; j < n; ++j) T[i * n + j] = P[i * n + j] - K[i] * h[j];
+            for (int i = 0; i < n; ++i) g[i] = 0.0;
+            for (int j = n1; j < n; ++j)
+                for (int i = 0; i < n; ++i) g[i] += C[j] * (P[j * n + i] - K[i] * h[j]);
+            for (int i = 0; i < n; ++i) {            /* Joseph form, upper triangle */
+                double r = R * K[i];
+                for (int j = i; j < n; ++j) P[i * n + j] = T[i * n + j] - g[i] * K[j] + r * K[j];
+            }
+            for (int i = 0; i < n; ++i)
+                for (int j = 0; j < i; ++j) P[i * n + j] = P[j * n + i];
+        } else {
+            nu = have ? y - cx : NAN;
+        }
+        for (int i = 0; i < n; ++i) ox[k * n + i] = x[i];
+        if (keepP)
+            for (int i = 0; i < n * n; ++i) oP[k * n * n + i] = P[i];
+        onu[k] = nu; oS[k] = S; oupd[k] = (unsigned char)doit;
+        double o = 0.0, v, vpe = 0.0;
+        int64_t z;
+        for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
+        if (mode == 2) { z = 0; v = o; }
+        else if (mode == 3) {
+            z = TZ[k]; vpe = TV[k];
+            v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe);
+        } else {
+            double d = o - op;
+            vpe = vp;
+            if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); }
+            else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); }
+            else { z = 2; v = vp; }
+        }
+        oz[k] = z; ov[k] = v;
+        const double *Az = A + z * n * n;            /* x- = A_z x + b,  G = A_z P */
+        int lo2 = z == 2 ? n1 : 0;
+        for (int i = 0; i < n; ++i) {
+            int lo = i >= n1 ? lo2 : 0, hi = i < n1 ? n1 : n;
+            double t = 0.0, b;
+            for (int j = lo; j < hi; ++j) t += Az[i * n + j] * x[j];
+            if (i < n1) b = B[i] * u;
+            else if (z == 1) b = eta1[i - n1];
+            else if (z == 3) b = eta3[i - n1];
+            else if (z == 2) b = B22[i - n1] * vpe;
+            else b = 0.0;
+            xn[i] = t + b;
+            for (int l = 0; l < n; ++l) G[i * n + l] = 0.0;
+            for (int j = lo; j < hi; ++j)
+                for (int l = 0; l < n; ++l) G[i * n + l] += Az[i * n + j] * P[j * n + l];
+        }
+        for (int i = 0; i < n; ++i) x[i] = xn[i];
+        const double *ATz = AT + z * n * n;          /* P- = G A_z^T + Q, upper part row i */
+        for (int i = 0; i < n; ++i) {
+            for (int j = i; j < n; ++j) acc[j] = 0.0;
+            for (int l = 0; l < n; ++l)
+                for (int j = i; j < n; ++j) acc[j] += ATz[l * n + j] * G[i * n + l];
+            for (int j = i; j < n; ++j) {
+                double e = acc[j] + Q[i * n + j];
+                P[i * n + j] = e; P[j * n + i] = e;
+            }
+        }
+        op = o; vp = v;
+    }
+    opv[0] = op; opv[1] = vp;
+    free(T);
+    return 0;
+}
+'''
+
+_STATE: dict[str, Any] = {}
+
+
+def disabled() -> bool:
+    """``SANDWICH_NO_CC=1`` in the environment: the C loop is never built or used."""
+    return os.environ.get('SANDWICH_NO_CC', '') not in ('', '0')
+
+
+def compiler() -> str | None:
+    """The C compiler: ``$CC`` if set, else ``cc``, ``gcc`` or ``clang`` on PATH."""
+    cc = os.environ.get('CC')
+    if cc:
+        return shutil.which(cc)
+    return shutil.which('cc') or shutil.which('gcc') or shutil.which('clang')
+
+
+def _library(cc: str) -> Path:
+    """Where the shared object for this source, these flags and this compiler is kept."""
+    from .fast import _cache_dir
+
+    real = os.path.realpath(cc)
+    try:
+        stamp = f'{real}:{os.stat(real).st_mtime_ns}'
+    except OSError:
+        stamp = real
+    key = hashlib.sha256('\0'.join((SOURCE, *FLAGS, stamp, os.uname().machine)).encode())
+    return _cache_dir() / f'sandwich_cloop_{key.hexdigest()[:16]}.so'
+
+
+def build(cc: str, lib: Path, flags: tuple[str, ...] = FLAGS) -> None:
+    """Compile :data:`SOURCE` into ``lib`` (atomically: a concurrent build is harmless);
+    OSError if the compiler fails."""
+    tag = f'{os.getpid()}.tmp'
+    src = lib.with_suffix(f'.{tag}.c')
+    out = lib.with_suffix(f'.{tag}.so')
+    try:
+        src.write_text(SOURCE)
+        proc = subprocess.run([cc, *flags, '-o', str(out), str(src)], capture_output=True,
+                              text=True, timeout=120, check=False)
+        if proc.returncode != 0:
+            msg = f'{cc} failed ({proc.returncode}): {proc.stderr.strip()[-300:]}'
+            raise OSError(msg)
+        os.replace(out, lib)
+    finally:
+        for p in (src, out):
+            p.unlink(missing_ok=True)
+
+
+def why_not() -> str | None:
+    """Why :func:`loop` is None (after it was called), else None."""
+    loop()
+    reason: str | None = _STATE.get('reason')
+    return reason
+
+
+def loop() -> Callable[..., tuple[float, float]] | None:
+    """The C loop with :func:`fast._kernel_loop`'s signature, or None (no compiler, the build
+    failed, ``SANDWICH_NO_CC=1``); built on the first call on this machine, then cached."""
+    if disabled():
+        _STATE['reason'] = 'SANDWICH_NO_CC is set'
+        return None
+    if 'loop' in _STATE:
+        fn: Callable[..., tuple[float, float]] | None = _STATE['loop']
+        return fn
+    _STATE['loop'] = None
+    cc = compiler()
+    if cc is None:
+        _STATE['reason'] = 'no C compiler (cc, gcc or clang) on PATH'
+        return None
+    try:
+        lib = _library(cc)
+        if not lib.is_file():
+            build(cc, lib)
+        _STATE['loop'] = load(lib)
+    except (OSError, subprocess.SubprocessError) as err:
+        _STATE['reason'] = f'the C loop could not be built or loaded: {err}'
+        return None
+    fn: Callable[..., tuple[float, float]] = _STATE['loop']
+    return fn
+
+
+def load(lib: Path) -> Callable[..., tuple[float, float]]:
+    """The loop in the shared object ``lib`` (built by :func:`build`), with
+    :func:`fast._kernel_loop`'s signature; OSError if it does not load."""
+    c_run = ctypes.CDLL(str(lib)).run
+    c_run.restype = ctypes.c_int
+    vp, i32, f64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+    c_run.argtypes = [i32, i32, i32, *[vp] * 8, *[f64] * 5, vp, vp, vp, ctypes.c_int64,
+                      vp, vp, vp, vp, i32, *[vp] * 7]
+
+    def ptr(a: np.ndarray, dtype: Any) -> int:
+        if a.dtype != dtype or not a.flags.c_contiguous:
+            msg = f'C loop: expected a contiguous {np.dtype(dtype)} array, found {a.dtype}'
+            raise TypeError(msg)
+        return a.ctypes.data
+
+    def run(mode: int, A: np.ndarray, B: np.ndarray, C: np.ndarray, C1: np.ndarray,
+            B22: np.ndarray, eta1: np.ndarray, eta3: np.ndarray, Q: np.ndarray, R: float,
+            m1: float, m2: float, D1: float, D2: float, n1: int,
+            x: np.ndarray, P: np.ndarray, op: float, vp: float,
+            U: np.ndarray, Y: np.ndarray, TZ: np.ndarray, TV: np.ndarray,
+            ox: np.ndarray, oP: np.ndarray, oz: np.ndarray, ov: np.ndarray,
+            onu: np.ndarray, oS: np.ndarray, oupd: np.ndarray) -> tuple[float, float]:
+        n = x.shape[0]
+        N = U.shape[0]
+        if not 1 <= n <= MAX_STATES or P.shape != (n, n):
+            msg = f'C loop: expected 1 to {MAX_STATES} states, found {n}'
+            raise ValueError(msg)
+        keep = oP.shape[0] > 0
+        f8 = np.float64
+        consts = [np.ascontiguousarray(a, dtype=f8) for a in (A, B, C, C1, B22, eta1, eta3, Q)]
+        for arr, shape in ((U, (N,)), (Y, (N,)), (TZ, (N,)), (TV, (N,)), (ox, (N, n)),
+                           (oz, (N,)), (ov, (N,)), (onu, (N,)), (oS, (N,)), (oupd, (N,))):
+            if arr.shape != shape:
+                msg = f'C loop: expected an array of shape {shape}, found {arr.shape}'
+                raise ValueError(msg)
+        if keep and oP.shape != (N, n, n):
+            msg = f'C loop: expected oP of shape {(N, n, n)}, found {oP.shape}'
+            raise ValueError(msg)
+        opv = np.array([op, vp], dtype=f8)
+        rc = c_run(int(mode), n, int(n1), *[ptr(c, f8) for c in consts],
+                   float(R), float(m1), float(m2), float(D1), float(D2),
+                   ptr(x, f8), ptr(P, f8), ptr(opv, f8), N, ptr(U, f8), ptr(Y, f8),
+                   ptr(TZ, np.int64), ptr(TV, f8), 1 if keep else 0, ptr(ox, f8),
+                   ptr(oP, f8) if keep else None, ptr(oz, np.int64), ptr(ov, f8),
+                   ptr(onu, f8), ptr(oS, f8), ptr(oupd, np.bool_))
+        if rc != 0:
+            raise MemoryError('C loop: out of memory')
+        return float(opv[0]), float(opv[1])
+
+    return run
