@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import shutil
 import subprocess
@@ -198,8 +199,9 @@ def build(cc: str, lib: Path, flags: tuple[str, ...] = FLAGS) -> None:
 
 
 def why_not() -> str | None:
-    """Why :func:`loop` is None (after it was called), else None."""
-    loop()
+    """Why :func:`loop` is None, else None."""
+    if loop() is not None:
+        return None
     reason: str | None = _STATE.get('reason')
     return reason
 
@@ -210,24 +212,81 @@ def loop() -> Callable[..., tuple[float, float]] | None:
     if disabled():
         _STATE['reason'] = 'SANDWICH_NO_CC is set'
         return None
-    if 'loop' in _STATE:
-        fn: Callable[..., tuple[float, float]] | None = _STATE['loop']
-        return fn
-    _STATE['loop'] = None
-    cc = compiler()
-    if cc is None:
-        _STATE['reason'] = 'no C compiler (cc, gcc or clang) on PATH'
-        return None
-    try:
-        lib = _library(cc)
-        if not lib.is_file():
-            build(cc, lib)
-        _STATE['loop'] = load(lib)
-    except (OSError, subprocess.SubprocessError) as err:
-        _STATE['reason'] = f'the C loop could not be built or loaded: {err}'
-        return None
-    fn: Callable[..., tuple[float, float]] = _STATE['loop']
-    return fn
+    if 'loop' not in _STATE:
+        _STATE['loop'] = None
+        cc = compiler()
+        if cc is None:
+            _STATE['reason'] = 'no C compiler (cc, gcc or clang) on PATH'
+            return None
+        try:
+            lib = _library(cc)
+            rejected = lib.with_suffix('.rejected')
+            if rejected.is_file():
+                _STATE['reason'] = (f'the C loop built by {cc} was not bit-identical to the '
+                                    f'Python loop ({rejected})')
+                return None
+            fresh = not lib.is_file()
+            if fresh:
+                build(cc, lib)
+            try:
+                fn = load(lib)
+            except OSError:                           # damaged in the cache: once more
+                build(cc, lib)
+                fn, fresh = load(lib), True
+        except (OSError, subprocess.SubprocessError) as err:
+            _STATE['reason'] = f'the C loop could not be built or loaded: {err}'
+            return None
+        bad = _self_check(fn) if fresh else ''        # checked once, when built
+        if bad:
+            os.replace(lib, rejected)
+            _STATE['reason'] = f'the C loop built by {cc} is not bit-identical: {bad}'
+            return None
+        _STATE['loop'] = fn
+    loaded: Callable[..., tuple[float, float]] | None = _STATE['loop']
+    return loaded
+
+
+def _self_check(fn: Callable[..., tuple[float, float]]) -> str:
+    """'' if ``fn`` gives the pure-Python loop's numbers bit for bit on a small switched
+    case (two orders, every zone, a missing measurement, each mode), else what differs: a
+    compiler that fuses or reorders operations is caught here, not in the results."""
+    from .fast import MODE_CODES, _kernel_loop
+
+    n1, n = 2, 4
+    A = np.zeros((4, n, n))
+    for z in range(4):
+        A[z, :2, :2] = [[0.0, 1.0], [0.41, 0.09]]
+        A[z, 2:, 2:] = [[0.0, 1.0], [0.5, 0.48]]
+        if z != 2:
+            A[z, 2:, :2] = np.outer([1.0, 0.63], [1.0, 0.0]) * (0.99 if z == 3 else 1.0)
+    B = np.array([0.16, 0.26, 0.0, 0.0])
+    C = np.array([0.0, 0.0, 1.0, 0.0])
+    C1 = np.array([1.0, 0.0])
+    B22 = np.array([1.0, 0.63])
+    Q = np.eye(n) * 1e-4 + 1e-6
+    N = 60
+    k = np.arange(N)
+    U = np.sign(np.sin(k * 0.3)) * 2.0
+    Y = np.sin(k * 0.2) * 0.3
+    Y[7] = math.nan
+    TZ = (k % 3 + 1).astype(np.int64)
+    TV = np.cos(k * 0.1)
+    for mode in MODE_CODES.values():
+        outs = []
+        for loop in (fn, _kernel_loop):
+            x = np.full(n, 0.1)
+            P = np.eye(n)
+            o = [np.empty((N, n)), np.empty((N, n, n)), np.empty(N, dtype=np.int64),
+                 np.empty(N), np.empty(N), np.empty(N), np.empty(N, dtype=np.bool_)]
+            end = loop(mode, A, B, C, C1, B22, B22 * -0.11, B22 * 0.15, Q, 1e-3, 1.0, 0.99,
+                       0.11, 0.15, n1, x, P, 0.0, 0.0, U, Y, TZ, TV, *o)
+            outs.append((end, x, P, o))
+        (e1, x1, P1, o1), (e2, x2, P2, o2) = outs
+        same = e1 == e2 and all(np.array_equal(a, b, equal_nan=True)
+                                for a, b in zip([x1, P1, *o1], [x2, P2, *o2]))
+        if not same:
+            return f'mode {mode} differs from the Python loop'
+    return ''
 
 
 def load(lib: Path) -> Callable[..., tuple[float, float]]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import math
 import pickle
+from typing import Any
 
 import numpy as np
 import pytest
@@ -254,6 +255,29 @@ def test_a_c_loop_that_cannot_be_built_is_a_reason_not_an_error(
     monkeypatch.setattr(cloop, '_STATE', {})
     monkeypatch.setenv('CC', 'no-such-compiler-here')
     assert cloop.loop() is None and 'no C compiler' in (cloop.why_not() or '')
+
+
+@needs_cc
+def test_a_c_loop_that_is_not_bit_identical_is_rejected_once_built(
+        monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """The self-check run on every fresh build: the real loop passes; one that differs in
+    the last bit of one output is set aside (``.rejected``) and never used."""
+    good = cloop.loop()
+    assert good is not None and cloop._self_check(good) == ''
+
+    def off_by_one_ulp(*args: Any) -> tuple[float, float]:
+        end = good(*args)
+        args[-3][5] = np.nextafter(args[-3][5], np.inf)      # one innovation, one ulp
+        return end
+    monkeypatch.setattr(cloop, '_STATE', {})
+    monkeypatch.setenv('SANDWICH_CACHE_DIR', str(tmp_path))
+    monkeypatch.setattr(cloop, 'load', lambda lib: off_by_one_ulp)
+    assert cloop.loop() is None
+    assert 'not bit-identical: mode 0 differs' in (cloop.why_not() or '')
+    [rejected] = tmp_path.rglob('*.rejected')
+    assert not list(tmp_path.rglob('*.so'))
+    monkeypatch.setattr(cloop, '_STATE', {})                   # another process: not rebuilt
+    assert cloop.loop() is None and str(rejected) in (cloop.why_not() or '')
 
 
 @needs_numba
