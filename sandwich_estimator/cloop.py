@@ -23,6 +23,7 @@ import math
 import os
 import shutil
 import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -175,7 +176,8 @@ def _library(cc: str) -> Path:
         stamp = f'{real}:{os.stat(real).st_mtime_ns}'
     except OSError:
         stamp = real
-    key = hashlib.sha256('\0'.join((SOURCE, *FLAGS, stamp, os.uname().machine)).encode())
+    machine = os.uname().machine if hasattr(os, 'uname') else sys.platform
+    key = hashlib.sha256('\0'.join((SOURCE, *FLAGS, stamp, machine)).encode())
     return _cache_dir() / f'sandwich_cloop_{key.hexdigest()[:16]}.so'
 
 

@@ -180,16 +180,25 @@ def test_generic_loop_is_bit_identical_to_the_generated_code(mode: str, backend:
         assert (a.o_prev, a.v_prev) == (b.o_prev, b.v_prev)
 
 
-@pytest.mark.parametrize('numba_allowed', [pytest.param(True, marks=needs_numba), False])
+@pytest.mark.parametrize('loop', [pytest.param('numba', marks=needs_numba),
+                                  pytest.param('c', marks=needs_cc), 'scalar'])
 @pytest.mark.parametrize('mode', MODES)
-def test_filter_run_equals_reference_and_steps(mode: str, numba_allowed: bool,
+def test_filter_run_equals_reference_and_steps(mode: str, loop: str,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    """SwitchedKalmanFilter.run routes through the kernels; step after run continues exactly."""
+    """SwitchedKalmanFilter.run routes through the kernels (the numba, the C or the scalar
+    loop); step after run continues exactly."""
+    numba_allowed = loop == 'numba'
     if not numba_allowed:
         monkeypatch.setenv('SANDWICH_NO_NUMBA', '1')
+    if loop != 'c':
+        monkeypatch.setenv('SANDWICH_NO_CC', '1')
+    monkeypatch.setattr(fast, '_NUMBA', {} if not numba_allowed else fast._NUMBA)
     monkeypatch.setattr(fast, 'NUMBA_MIN_SAMPLES', 0)   # the compiled loop even for a short run
+    monkeypatch.setattr(fast, 'C_MIN_SAMPLES', 0)
     monkeypatch.setattr(fast, 'MAX_UNROLLED_ORDER', 0)  # the generic one (no compile per order)
     assert fast.have_numba() == numba_allowed
+    spec = SwitchedKalmanFilter(load_model('xaxis'), mode)._spec
+    assert fast.auto_backend(spec, 240).startswith(loop)
     m, u, y, sim = scenario(5, 240)
     want = reference_run(m, mode, u, y, sim)
     est = SwitchedKalmanFilter(m, mode)
