@@ -559,10 +559,12 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    'not reached for a 0.8 MB bag: a successful read costs a fixed working set above the '
-    'small-bag baseline (measured: estimate +6-10 MiB, identify +1-6 MiB, the replay source '
-    '+3.5 MiB (one 1 MiB chunk as rosbags expands it), evaluate +1.8 MiB, plot of a 1.3 MB estimate bag '
-    '+2.8 MiB); test_fastbag checks that estimate\'s does not grow with the bag'))
+    'not reached for a 0.8 MB bag: a successful read costs a working set of one block above '
+    'the small-bag baseline (measured 2026-12-15 in these forks: estimate +0.6-3.4 MiB, +4.2-4.5 MiB where a '
+    'flipped message index sends it through rosbags, which expands a 1 MiB chunk about 8x; '
+    'identify +0.2-1.2 MiB, the replay source +0.1-2.2 MiB, evaluate below the baseline, '
+    'plot of a 1.2 MB estimate bag +5.8 MiB); test_fastbag checks that estimate\'s does '
+    'not grow with the bag'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
