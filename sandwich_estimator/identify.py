@@ -662,6 +662,11 @@ EXPLORE_SAMPLES = 2000
 KEEP = 2
 #: the gain-split scalings tried from the best candidate (see :func:`search`)
 VALLEY_SCALES = (0.5, 0.7, 1.4, 2.0)
+#: a model whose L2 numerator coefficient b2j (j ≥ 2) exceeds this, against b21 = 1, gets a
+#: warning that the gain split is degenerate (measured: 0.15–0.7 on every test row the
+#: split is fixed on, the truths 0.15–0.7; 5.9e4 on the shipped xaxis_high_noise bag, where
+#: the equation error falls all the way along the split, std(ô) 1.1e-5 against 0.58)
+DEGENERATE_SPLIT = 100.0
 
 
 class Candidate(NamedTuple):
@@ -1031,6 +1036,7 @@ class Identification:
     val_nis: float               #: mean ν²/S of the MKF over the validation part
     seconds: float
     extra: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()   #: what the user should know of this model (WARNING lines)
 
     def summary(self) -> list[str]:
         """Lines for the terminal and the model file's header."""
@@ -1060,6 +1066,7 @@ class Identification:
              f'(RMSE {self.val_rmse:.4g}, std(y) {self.val_rmse / self.val_nrmse:.4g})'),
             (f'noise (MKF innovation likelihood, training): Q = blockdiag({nz.q1:.4g}·I{n1}, '
              f'{nz.q2:.4g}·I{n2}), R = {nz.r:.4g}; MKF mean NIS on validation {self.val_nis:.3f}'),
+            *(f'WARNING: {w}' for w in self.warnings),
         ]
 
 
@@ -1131,11 +1138,21 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
     tick()
     model = p.to_model(name=name, sample_time=sample_time, velocity_scale=velocity_scale,
                        Q=noise.Q(n1, n2), R=noise.r)
-    y_sim = respond(p, u).y
+    resp = respond(p, u)
+    y_sim = resp.y
     from .filters import SwitchedKalmanFilter
 
     run = SwitchedKalmanFilter(model, 'mkf').run(u, y)
     tick()
+    warnings = []
+    split = float(np.max(np.abs(p.b2[1:]))) if n2 > 1 else 0.0
+    if split > DEGENERATE_SPLIT:
+        warnings.append(
+            f"degenerate gain split: L2's numerator coefficient reaches {split:.3g} against "
+            f'B22[0] = 1 (about 1 where the record fixes the split): the record is too noisy '
+            f'to tell how the gain divides between L1 and L2, so ô (std {float(np.std(resp.o)):.3g}), '
+            f"D1, D2 and the MKF's x22 = ŷ[k+1] − v[k] have no meaning; the fit and x21 may "
+            f'(record with less noise or more excitation)')
     return Identification(
         model=model, params=p, criterion=kind, kappa=kappa,
         noise_c=chosen.noise_c, noise=noise, samples=u.shape[0], n_train=n_train,
@@ -1146,7 +1163,8 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         val_nrmse=nrmse(y_sim[n_train:], y[n_train:]),
         val_nis=float(np.mean(run.nis[n_train:])),
         seconds=time.monotonic() - t0,
-        extra={'equation_cost': ee.cost, 'armax_cost': armax.cost if armax else math.nan})
+        extra={'equation_cost': ee.cost, 'armax_cost': armax.cost if armax else math.nan},
+        warnings=tuple(warnings))
 
 
 # --------------------------------------------------------------------------- against a known truth

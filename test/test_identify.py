@@ -201,6 +201,7 @@ class Case(NamedTuple):
     y: np.ndarray
     x: np.ndarray
     n_train: int
+    warnings: tuple[str, ...] = ()
 
 
 _CACHE: dict[str, Case] = {}
@@ -230,11 +231,13 @@ def _shipped(name: str, tmp: Path) -> Case:
             assert key in text
         model = load_model(out)
         n_train = round(0.7 * len(u))
+        warnings = tuple(ln.removeprefix('# WARNING: ') for ln in text.splitlines()
+                         if ln.startswith('# WARNING: '))
     else:
         result = identify(u, y, truth.n1, truth.n2, sample_time=truth.sample_time,
                           velocity_scale=truth.velocity_scale, name=name)
-        model, n_train = result.model, result.n_train
-    return Case(name, SHIPPED_CASES[name], model, truth, u, y, x, n_train)
+        model, n_train, warnings = result.model, result.n_train, result.warnings
+    return Case(name, SHIPPED_CASES[name], model, truth, u, y, x, n_train, warnings)
 
 
 def _further(name: str) -> Case:
@@ -244,7 +247,8 @@ def _further(name: str) -> Case:
     truth = m.with_noise(Q=m.Q * qf, R=m.R * rf)
     sim = simulate(truth, excitation_input(truth.excitation, 6000), seed=0)
     result = identify(sim.u, sim.y, truth.n1, truth.n2, sample_time=truth.sample_time, name=name)
-    return Case(name, level, result.model, truth, sim.u, sim.y, sim.x, result.n_train)
+    return Case(name, level, result.model, truth, sim.u, sim.y, sim.x, result.n_train,
+                result.warnings)
 
 
 @pytest.fixture(scope='module')
@@ -312,6 +316,22 @@ def test_mkf_with_the_identified_model_within_1_2_on_the_l2_states(identified: A
     c = identified(name)
     comp = compare_with_truth(c.model, c.truth, c.u, c.y, n_train=c.n_train, x_true=c.x)
     assert comp.mkf_ratio is not None and comp.mkf_ratio <= 1.2, comp.lines()
+
+
+@pytest.mark.parametrize('name', ALL)
+def test_a_degenerate_gain_split_is_warned_of(identified: Any, name: str) -> None:
+    """xaxis_high_noise's record is too noisy to fix the gain split: the equation error falls
+    all the way along it (b22 ≈ 6e4, std(ô) ≈ 1e-5 against the truth's 0.58); every other
+    row fixes it (|b2j| ≤ 0.7) and gets no warning."""
+    c = identified(name)
+    p = SandwichParams.from_model(c.model)
+    split = float(np.max(np.abs(p.b2[1:])))
+    if name == 'xaxis_high_noise':
+        assert split > 1e3
+        [w] = c.warnings
+        assert w.startswith('degenerate gain split: ') and 'x22' in w
+    else:
+        assert split < 1.0 and not c.warnings
 
 
 def test_the_model_file_is_normalised_and_loads(identified: Any) -> None:
