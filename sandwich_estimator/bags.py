@@ -1370,21 +1370,106 @@ def _attach(log_ns: np.ndarray, ref_log: np.ndarray) -> np.ndarray:
     return np.where(use_left, left, j).astype(np.int64)
 
 
-def _decode_all(path: Path, wanted: Iterable[str]) -> dict[str, list[tuple[int, Any]]]:
-    """Deserialised messages per topic, ``(log_ns, msg)``; BagError naming the topic, the
-    count and the first log time if any message does not decode (a damaged bag: the
-    figures made of it would silently lack samples)."""
-    out: dict[str, list[tuple[int, Any]]] = {t: [] for t in wanted}
+class _Rows:
+    """The messages of one topic reduced to numbers as they are read: per message its log
+    time, an integer (a header stamp, a uint8), a row of float64 (a JointState's position,
+    an array's data from its ``data_offset`` on) and, for the message with the smallest log
+    time, its names.  Rows of the first message's width are kept in flat ``array``s (8 bytes
+    a number, where the deserialised message takes 1–2 kB); rows of any other width aside.
+    Nothing is lost against keeping the messages: the readers below select and place rows
+    exactly as they did with them."""
+
+    def __init__(self) -> None:
+        from array import array
+
+        self.logs = array('q')
+        self.ints = array('q')
+        self.values = array('d')
+        self.width: int | None = None
+        self.other: list[tuple[int, int, int, np.ndarray]] = []   #: (order, log, int, row)
+        self.first: tuple[int, list[str]] | None = None            #: (log, names)
+        self.count = 0
+
+    def add(self, log_ns: int, integer: int, row: Any, names: Sequence[str] = ()) -> None:
+        vals = np.asarray(row, dtype=float).reshape(-1)
+        if self.width is None:
+            self.width = vals.shape[0]
+        if self.first is None or log_ns < self.first[0]:
+            self.first = (log_ns, list(names))
+        if vals.shape[0] == self.width:
+            self.logs.append(log_ns)
+            self.ints.append(integer)
+            self.values.extend(vals.tolist())
+        else:
+            self.other.append((self.count, log_ns, integer, vals))
+        self.count += 1
+
+    def table(self, width: int | None = None, *, at_least: bool = False
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(log_ns, ints, rows)`` in arrival order, of the rows ``width`` wide (or, with
+        ``at_least``, at least that wide, cut to it); ``width`` None: the first row's."""
+        w = self.width if width is None else width
+        logs = np.frombuffer(self.logs, dtype=np.int64) if self.logs else np.empty(0, np.int64)
+        ints = np.frombuffer(self.ints, dtype=np.int64) if self.ints else np.empty(0, np.int64)
+        main_w = self.width or 0
+        if w is None:
+            return logs, ints, np.empty((0, 0))
+        rows = (np.frombuffer(self.values, dtype=np.float64).reshape(-1, main_w)
+                if self.values and main_w else np.empty((logs.shape[0], main_w)))
+        keep_main = main_w == w or (at_least and main_w >= w)
+        extra = [(o, lg, i, r[:w]) for o, lg, i, r in self.other
+                 if r.shape[0] == w or (at_least and r.shape[0] >= w)]
+        if not extra:
+            if keep_main:
+                return logs.copy(), ints.copy(), rows[:, :w].copy()
+            return np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, w))
+        # rows aside are rare (a damaged or odd bag): merge them back in arrival order
+        n_main = logs.shape[0] if keep_main else 0
+        aside = {o for o, *_ in self.other}
+        main_order = np.array([k for k in range(self.count) if k not in aside][:n_main],
+                              dtype=np.int64)
+        order = np.concatenate([main_order, np.array([o for o, *_ in extra], dtype=np.int64)])
+        all_logs = np.concatenate([logs[:n_main], np.array([lg for _, lg, _, _ in extra], np.int64)])
+        all_ints = np.concatenate([ints[:n_main], np.array([i for _, _, i, _ in extra], np.int64)])
+        all_rows = np.concatenate([rows[:n_main, :w].reshape(n_main, w),
+                                   np.array([r for *_, r in extra]).reshape(len(extra), w)])
+        arrival = np.argsort(order, kind='stable')
+        return all_logs[arrival], all_ints[arrival], all_rows[arrival]
+
+
+#: how each kind of topic is reduced to a :class:`_Rows` row: (integer, float64 row, names)
+_JOINT_ROW = 'joint'          #: header stamp, position, names
+_ARRAY_ROW = 'array'          #: 0, data[data_offset:]
+_SCALAR_ROW = 'scalar'        #: int(data) for a uint8, else 0; [float(data)]
+
+
+def _reduce(msg: Any, kind: str) -> tuple[int, Any, Sequence[str]]:
+    if kind == _JOINT_ROW:
+        return stamp_ns_of(msg), msg.position, msg.name
+    if kind == _ARRAY_ROW:
+        return 0, msg.data[int(msg.layout.data_offset):], ()
+    value = msg.data
+    return (int(value) if isinstance(value, (int, np.integer)) else 0), [float(value)], ()
+
+
+def _decode_all(path: Path, wanted: Mapping[str, str]) -> dict[str, _Rows]:
+    """The messages of each topic in ``wanted`` (topic → kind, see :func:`_reduce`) reduced
+    to :class:`_Rows` as they are read; BagError naming the topic, the count and the first
+    log time if any message does not decode (a damaged bag: the figures made of it would
+    silently lack samples)."""
+    out: dict[str, _Rows] = {t: _Rows() for t in wanted}
     bad: Counter[str] = Counter()
     first_bad: dict[str, int] = {}
     for name, msgtype, log_ns, data in iter_raw(path, out):
         try:
-            out[name].append((log_ns, deserialize(data, msgtype)))
+            integer, row, names = _reduce(deserialize(data, msgtype), wanted[name])
         except Exception:  # noqa: BLE001 - whatever a damaged payload makes the decoder raise
             bad[name] += 1
             first_bad.setdefault(name, log_ns)
+            continue
+        out[name].add(log_ns, integer, row, names)
     if bad:
-        what = ', '.join(f'{n} of {n + len(out[t])} on {t} (the first at log time '
+        what = ', '.join(f'{n} of {n + out[t].count} on {t} (the first at log time '
                          f'{first_bad[t]} ns)' for t, n in sorted(bad.items()))
         msg = f'{path}: messages that do not decode: {what}; the bag is damaged'
         raise BagError(msg)
@@ -1402,17 +1487,46 @@ def _placement(logs: np.ndarray, ref_log: np.ndarray) -> np.ndarray:
     return _attach(logs, ref_log)
 
 
-def _headerless(series: list[tuple[int, Any]], ref_log: np.ndarray, n: int,
-                value: Callable[[Any], Any], fill: Any, dtype: Any) -> np.ndarray:
-    """Values of a headerless topic placed on the reference samples (see :func:`_placement`)."""
+def _headerless(rows: _Rows, ref_log: np.ndarray, n: int, fill: Any, dtype: Any) -> np.ndarray:
+    """Values of a headerless scalar topic (uint8: its integer, float64: its value) placed
+    on the reference samples (see :func:`_placement`); later messages on a row win."""
     out = np.full(n, fill, dtype=dtype)
-    if not series or n == 0:
+    if not rows.count or n == 0:
         return out
-    series = sorted(series, key=lambda r: r[0])
-    idx = _placement(np.array([t for t, _ in series], dtype=np.int64), ref_log)
-    for i, (_, msg) in zip(idx, series):
-        out[i] = value(msg)
+    logs, ints, vals = rows.table(1)
+    order = np.argsort(logs, kind='stable')
+    idx = _placement(logs[order], ref_log)
+    src = ints[order] if np.dtype(dtype).kind in 'iu' else vals[order, 0]
+    for i, value in zip(idx.tolist(), src.tolist()):
+        out[i] = value
     return out
+
+
+def _placed_rows(rows: _Rows, width: int, ref_log: np.ndarray, n: int) -> np.ndarray | None:
+    """(n, width) rows of an array topic (the first ``width`` values from its
+    ``data_offset``; shorter ones skipped) placed on the reference samples, NaN where none;
+    None if the topic has no message."""
+    if not rows.count:
+        return None
+    out = np.full((n, width), math.nan)
+    logs, _, vals = rows.table(width, at_least=True)
+    if logs.shape[0]:
+        order = np.argsort(logs, kind='stable')
+        idx = _placement(logs[order], ref_log)
+        for i, k in zip(idx.tolist(), order.tolist()):
+            out[i] = vals[k]
+    return out
+
+
+def _joint_rows(rows: _Rows) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """A JointState topic's rows in log-time order, those as long as the first's names:
+    ``(names, stamp_ns, log_ns, position)``."""
+    assert rows.first is not None
+    names = rows.first[1]
+    n = len(names)
+    logs, stamps, pos = rows.table(n)
+    order = np.argsort(logs, kind='stable')
+    return names, stamps[order], logs[order], pos[order].reshape(-1, n)
 
 
 @dataclass(frozen=True)
@@ -1437,20 +1551,13 @@ def read_truth(path: str | Path, *, namespace: str = '') -> TruthSeries:
         msg = f'{path}: no {state_t} topic: not a bag with ground truth (a simulated experiment)'
         raise BagError(msg)
     zone_t, v_t = prefix + topics.TRUTH_ZONE, prefix + topics.TRUTH_BACKLASH
-    data = _decode_all(path, [state_t, zone_t, v_t])
-    states = sorted(((stamp_ns_of(m), log, m) for log, m in data[state_t]), key=lambda r: r[1])
-    if not states:
+    data = _decode_all(path, {state_t: _JOINT_ROW, zone_t: _SCALAR_ROW, v_t: _SCALAR_ROW})
+    if not data[state_t].count:
         msg = f'{path}: topic {state_t} has no messages'
         raise BagError(msg)
-    names = list(states[0][2].name)
-    n = len(names)
-    rows = [(s, log, np.asarray(m.position, dtype=float)) for s, log, m in states
-            if len(m.position) == n]
-    stamps = np.array([s for s, _, _ in rows], dtype=np.int64)
-    ref_log = np.array([log for _, log, _ in rows], dtype=np.int64)
-    x = np.array([p for _, _, p in rows]).reshape(len(rows), n)
-    zone = _headerless(data[zone_t], ref_log, len(rows), lambda m: int(m.data), 0, np.int64)
-    v = _headerless(data[v_t], ref_log, len(rows), lambda m: float(m.data), math.nan, float)
+    names, stamps, ref_log, x = _joint_rows(data[state_t])
+    zone = _headerless(data[zone_t], ref_log, len(stamps), 0, np.int64)
+    v = _headerless(data[v_t], ref_log, len(stamps), math.nan, float)
     order = np.argsort(stamps, kind='stable')
     return TruthSeries(stamps[order], names, x[order], zone[order], v[order])
 
@@ -1506,57 +1613,41 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
         filters = json.loads(info.custom.get(META_FILTERS, '{}'))
     except ValueError:
         filters = {}
-    wanted = [f'/{ns}/{t}' for ns in spaces for t in (
-        topics.EST_STATE, topics.EST_COVARIANCE, topics.EST_ZONE, topics.EST_BACKLASH,
-        EST_INNOVATION, topics.EST_ZONE_PROBABILITIES) if covariance or t != topics.EST_COVARIANCE]
-    data = _decode_all(path, [w for w in wanted if w in info.topics])
+    kinds = {topics.EST_STATE: _JOINT_ROW, topics.EST_COVARIANCE: _ARRAY_ROW,
+             topics.EST_ZONE: _SCALAR_ROW, topics.EST_BACKLASH: _SCALAR_ROW,
+             EST_INNOVATION: _JOINT_ROW, topics.EST_ZONE_PROBABILITIES: _ARRAY_ROW}
+    wanted = {f'/{ns}/{t}': kind for ns in spaces for t, kind in kinds.items()
+              if covariance or t != topics.EST_COVARIANCE}
+    data = _decode_all(path, {t: k for t, k in wanted.items() if t in info.topics})
+    empty = _Rows()
     out: dict[str, EstimateSeries] = {}
     for ns in spaces:
-        def get(t: str, _ns: str = ns) -> list[tuple[int, Any]]:
-            return data.get(f'/{_ns}/{t}', [])
-        states = sorted(get(topics.EST_STATE), key=lambda r: r[0])
-        if not states:
+        def get(t: str, _ns: str = ns) -> _Rows:
+            return data.get(f'/{_ns}/{t}', empty)
+        if not get(topics.EST_STATE).count:
             continue
-        names = list(states[0][1].name)
+        names, stamps, ref_log, x = _joint_rows(get(topics.EST_STATE))
         n = len(names)
-        states = [(log, m) for log, m in states if len(m.position) == n]
-        stamps = np.array([stamp_ns_of(m) for _, m in states], dtype=np.int64)
-        ref_log = np.array([log for log, _ in states], dtype=np.int64)
-        x = np.array([np.asarray(m.position, dtype=float) for _, m in states]).reshape(-1, n)
-        N = len(states)
-        P = zone = v = nu = S = probs = None
-        if get(topics.EST_COVARIANCE):
-            P = np.full((N, n, n), math.nan)
-            good = sorted(((log, m) for log, m in get(topics.EST_COVARIANCE)
-                           if len(m.data) >= int(m.layout.data_offset) + n * n),
-                          key=lambda r: r[0])
-            if good:
-                idx = _placement(np.array([log for log, _ in good], dtype=np.int64), ref_log)
-                for i, (_, m) in zip(idx, good):
-                    off = int(m.layout.data_offset)   # row-major n×n from data_offset on
-                    P[i] = np.asarray(m.data[off:off + n * n], dtype=float).reshape(n, n)
-        if get(topics.EST_ZONE):
-            zone = _headerless(get(topics.EST_ZONE), ref_log, N, lambda m: int(m.data), 0, np.int64)
-        if get(topics.EST_BACKLASH):
-            v = _headerless(get(topics.EST_BACKLASH), ref_log, N, lambda m: float(m.data),
-                            math.nan, float)
-        if get(EST_INNOVATION):
+        N = stamps.shape[0]
+        P = _placed_rows(get(topics.EST_COVARIANCE), n * n, ref_log, N)
+        if P is not None:
+            P = P.reshape(N, n, n)                    # row-major n×n from data_offset on
+        zone = v = nu = S = None
+        if get(topics.EST_ZONE).count:
+            zone = _headerless(get(topics.EST_ZONE), ref_log, N, 0, np.int64)
+        if get(topics.EST_BACKLASH).count:
+            v = _headerless(get(topics.EST_BACKLASH), ref_log, N, math.nan, float)
+        inn = get(EST_INNOVATION)
+        if inn.count:
             nu = np.full(N, math.nan)
             S = np.full(N, math.nan)
-            pos = {s: k for k, s in enumerate(stamps.tolist())}
-            for _, m in get(EST_INNOVATION):
-                k = pos.get(stamp_ns_of(m))
-                if k is not None and len(m.position) >= 2:
-                    nu[k], S[k] = float(m.position[0]), float(m.position[1])
-        if get(topics.EST_ZONE_PROBABILITIES):
-            probs = np.full((N, 3), math.nan)
-            good = sorted(((log, m) for log, m in get(topics.EST_ZONE_PROBABILITIES)
-                           if len(m.data) >= int(m.layout.data_offset) + 3), key=lambda r: r[0])
-            if good:
-                idx = _placement(np.array([log for log, _ in good], dtype=np.int64), ref_log)
-                for i, (_, m) in zip(idx, good):
-                    off = int(m.layout.data_offset)
-                    probs[i] = np.asarray(m.data[off:off + 3], dtype=float)
+            pos = {st: k for k, st in enumerate(stamps.tolist())}
+            _, inn_stamps, inn_rows = inn.table(2, at_least=True)  # ν, S: the first two
+            for st, (a_nu, a_s) in zip(inn_stamps.tolist(), inn_rows.tolist()):
+                k = pos.get(st)
+                if k is not None:
+                    nu[k], S[k] = a_nu, a_s
+        probs = _placed_rows(get(topics.EST_ZONE_PROBABILITIES), 3, ref_log, N)
         order = np.argsort(stamps, kind='stable')
         parent = ns[:-len(topics.EST_SMOOTHED) - 1] if ns.endswith('/' + topics.EST_SMOOTHED) else None
         source = parent if parent in spaces else None
