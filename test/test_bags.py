@@ -270,6 +270,30 @@ def _only_joint_states(tmp_path: Path) -> Path:
     return path
 
 
+def test_rows_keep_the_numbers_of_every_message_whatever_its_width() -> None:
+    """The readers keep each message as numbers (bags._Rows): rows of the first message's
+    width in flat arrays, others aside, merged back in arrival order when asked for."""
+    rows = bags._Rows()
+    rows.add(20, 7, [1.0, 2.0], ['a', 'b'])
+    rows.add(10, 8, [3.0, 4.0, 5.0], ['c', 'd', 'e'])       # earlier log time: its names
+    rows.add(30, 9, [6.0, 7.0])
+    rows.add(40, 10, [8.0])
+    assert rows.count == 4 and rows.first == (10, ['c', 'd', 'e'])
+    logs, ints, vals = rows.table()                          # the first row's width
+    assert logs.tolist() == [20, 30] and ints.tolist() == [7, 9]
+    assert vals.tolist() == [[1.0, 2.0], [6.0, 7.0]]
+    logs, ints, vals = rows.table(3)
+    assert logs.tolist() == [10] and vals.tolist() == [[3.0, 4.0, 5.0]]
+    logs, ints, vals = rows.table(2, at_least=True)          # cut to 2, in arrival order
+    assert logs.tolist() == [20, 10, 30] and ints.tolist() == [7, 8, 9]
+    assert vals.tolist() == [[1.0, 2.0], [3.0, 4.0], [6.0, 7.0]]
+    logs, _, vals = rows.table(1, at_least=True)
+    assert logs.tolist() == [20, 10, 30, 40] and vals[:, 0].tolist() == [1.0, 3.0, 6.0, 8.0]
+    assert rows.table(4)[2].shape == (0, 4)
+    empty = bags._Rows()
+    assert empty.count == 0 and empty.table(3)[2].shape == (0, 3)
+
+
 def test_placement_by_position_when_counts_match_else_by_nearest_log_time() -> None:
     ref = np.array([0, 10, 20, 30])
     # bunched arrival (a busy recorder): one per sample, so by position
