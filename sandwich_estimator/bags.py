@@ -56,7 +56,7 @@ import zlib
 from collections import Counter, deque
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
@@ -868,15 +868,17 @@ def _storages(reader: Any) -> list[Any]:
     raise _FastReadUnsupported('storage')
 
 
-def _channel_ids(reader: Any, storage: Any, topic: str) -> set[int]:
-    """Channel ids in ``storage`` whose messages rosbags gives for ``topic`` (its own matching)."""
+def _channel_ids(reader: Any, storage: Any, topic: str,
+                 msgtypes: Collection[str] = (JOINT_STATE,)) -> set[int]:
+    """Channel ids in ``storage`` whose messages rosbags gives for ``topic`` (its own
+    matching); _FastReadUnsupported for a type not in ``msgtypes``."""
     wanted = [c for c in reader.connections if c.topic == topic]
     ids = set()
     for x in storage.connections:
         for y in wanted:
             if (y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext
                     and (not x.digest or not y.digest or y.digest == x.digest)):
-                if x.msgtype != JOINT_STATE:
+                if x.msgtype not in msgtypes:
                     raise _FastReadUnsupported('type')
                 ids.add(int(x.id))
                 break
@@ -887,7 +889,7 @@ def _u64(raw: np.ndarray, at: np.ndarray) -> np.ndarray:
     return cdr.gather(raw, at, 8).copy().view('<u8').reshape(-1)
 
 
-def _mcap_payloads(path: Path, topic: str
+def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_STATE,)
                    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """``(chunk, starts, lengths, log_ns)`` of ``topic``'s messages per MCAP chunk, in the
     order the rosbags reader gives them, read from the chunks and their message indexes.
@@ -910,7 +912,7 @@ def _mcap_payloads(path: Path, topic: str
     try:
         plan = []
         for storage in _storages(reader):
-            ids = _channel_ids(reader, storage, topic)
+            ids = _channel_ids(reader, storage, topic, msgtypes)
             if not ids:
                 continue
             if not storage.chunks:
@@ -1404,6 +1406,27 @@ class _Rows:
             self.other.append((self.count, log_ns, integer, vals))
         self.count += 1
 
+    def add_many(self, log_ns: np.ndarray, ints: np.ndarray, rows: np.ndarray,
+                 names: Sequence[str] = ()) -> None:
+        """Messages of one structure at once (all named ``names``), as :meth:`add` each."""
+        m = int(log_ns.shape[0])
+        if m == 0:
+            return
+        if self.width is None:
+            self.width = int(rows.shape[1])
+        at = int(np.argmin(log_ns))                    # the first of the smallest log time
+        if self.first is None or int(log_ns[at]) < self.first[0]:
+            self.first = (int(log_ns[at]), list(names))
+        if rows.shape[1] == self.width:
+            self.logs.frombytes(np.ascontiguousarray(log_ns, dtype='<i8').tobytes())
+            self.ints.frombytes(np.ascontiguousarray(ints, dtype='<i8').tobytes())
+            self.values.frombytes(np.ascontiguousarray(rows, dtype='<f8').tobytes())
+        else:
+            self.other.extend((self.count + k, int(lg), int(i), np.array(r, dtype=float))
+                              for k, (lg, i, r) in enumerate(zip(log_ns.tolist(),
+                                                                 ints.tolist(), rows)))
+        self.count += m
+
     def table(self, width: int | None = None, *, at_least: bool = False
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(log_ns, ints, rows)`` in arrival order, of the rows ``width`` wide (or, with
@@ -1452,11 +1475,207 @@ def _reduce(msg: Any, kind: str) -> tuple[int, Any, Sequence[str]]:
     return (int(value) if isinstance(value, (int, np.integer)) else 0), [float(value)], ()
 
 
-def _decode_all(path: Path, wanted: Mapping[str, str]) -> dict[str, _Rows]:
+class _TemplateRows:
+    """One topic's payloads reduced by column (:func:`_reduce`'s numbers without the
+    typestore): the topic's first payload is the template; a payload of its length whose
+    bytes equal the template's outside the value fields (a header stamp and a JointState's
+    positions, an array's float64 data, a scalar) has its structure, so its numbers are read
+    from those fields.  The template is used only if the typestore reads it to the same
+    numbers (:meth:`of`); any other payload goes through the typestore alone."""
+
+    def __init__(self, template: bytes, variable: np.ndarray, msgtype: str, kind: str,
+                 extract: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                 names: Sequence[str]) -> None:
+        self.length = len(template)
+        self.msgtype = msgtype
+        self.kind = kind
+        self.fixed = ~variable
+        self.expect = np.frombuffer(template, dtype=np.uint8)[self.fixed]
+        self.extract = extract
+        self.names = list(names)
+
+    @classmethod
+    def of(cls, template: bytes, msgtype: str, kind: str) -> _TemplateRows | None:
+        """The reducer for payloads like ``template``, or None (another structure, or
+        one the typestore reads otherwise)."""
+        L = len(template)
+        variable = np.zeros(L, dtype=bool)
+        names: Sequence[str] = ()
+        extract: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+        try:
+            if kind == _JOINT_ROW and msgtype == JOINT_STATE:
+                lay = cdr.joint_state_layout(template)
+                off, count = lay.position
+                variable[4:12] = True
+                variable[off:off + 8 * count] = True
+                names = lay.names
+                extract = partial(_joint_columns, off=off, count=count)
+            elif kind == _ARRAY_ROW and msgtype == FLOAT64_ARRAY:
+                start, count, data_offset = _float64_array_fields(template)
+                variable[start:start + 8 * count] = True
+                extract = partial(_array_columns, start=start, count=count,
+                                  skip=min(data_offset, count))
+            elif kind == _SCALAR_ROW and msgtype == FLOAT64 and L == 12:
+                variable[4:12] = True
+                extract = _float64_columns
+            elif kind == _SCALAR_ROW and msgtype == UINT8 and 5 <= L <= 8:   # 8: rmw pads
+                variable[4] = True
+                extract = _uint8_columns
+            else:
+                return None
+            if template[:4] != cdr.CDR_LE:
+                return None
+            reducer = cls(template, variable, msgtype, kind, extract, names)
+            # the typestore must read the template to the same numbers
+            integer, row, want_names = _reduce(deserialize(template, msgtype), kind)
+        except Exception:  # noqa: BLE001 - a template the typestore cannot read: not used
+            return None
+        ints, vals = extract(np.frombuffer(template, dtype=np.uint8)[None, :])
+        want = np.asarray(row, dtype=float).reshape(-1)
+        if (int(ints[0]) != integer or vals.shape[1] != want.shape[0]
+                or not np.array_equal(vals[0], want, equal_nan=True)
+                or list(want_names) != list(names)):
+            return None
+        return reducer
+
+    def reduce(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+               log_ns: np.ndarray, rows: _Rows) -> int:
+        """Add one chunk's payloads to ``rows`` in their order; the count that the typestore
+        could not read (they are left out, as the typestore path counts them)."""
+        n = starts.shape[0]
+        ok = lengths == self.length
+        idx = np.flatnonzero(ok)
+        if idx.shape[0]:
+            M = cdr.gather(buf, starts[idx], self.length)
+            ok[idx] = np.all(M[:, self.fixed] == self.expect, axis=1)
+        bad = 0
+        k = 0
+        edges = np.flatnonzero(np.diff(np.concatenate([[-1], ok.astype(np.int8), [-1]])))
+        for a, b in zip(edges[:-1].tolist(), edges[1:].tolist()):
+            if a >= n:
+                break
+            if ok[a]:
+                M = cdr.gather(buf, starts[a:b], self.length)
+                ints, vals = self.extract(M)
+                rows.add_many(log_ns[a:b], ints, vals, self.names)
+            else:
+                for j in range(a, b):
+                    data = bytes(buf[int(starts[j]):int(starts[j]) + int(lengths[j])])
+                    try:
+                        integer, row, names = _reduce(deserialize(data, self.msgtype), self.kind)
+                    except Exception:  # noqa: BLE001 - a damaged payload: counted
+                        bad += 1
+                        continue
+                    rows.add(int(log_ns[j]), integer, row, names)
+            k = b
+        assert k == n
+        return bad
+
+
+def _joint_columns(rows: np.ndarray, off: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Header stamps (ns) and positions of JointState payloads of one structure."""
+    sec = np.ascontiguousarray(rows[:, 4:8]).view('<i4').reshape(-1)
+    nsec = np.ascontiguousarray(rows[:, 8:12]).view('<u4').reshape(-1)
+    stamp = sec.astype(np.int64) * 1_000_000_000 + nsec.astype(np.int64)
+    vals = np.ascontiguousarray(rows[:, off:off + 8 * count]).view('<f8')
+    return stamp, vals.reshape(rows.shape[0], count)
+
+
+def _array_columns(rows: np.ndarray, start: int, count: int, skip: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The data from ``data_offset`` on of Float64MultiArray payloads of one structure."""
+    vals = np.ascontiguousarray(rows[:, start:start + 8 * count]).view('<f8')
+    return np.zeros(rows.shape[0], dtype=np.int64), vals.reshape(rows.shape[0], count)[:, skip:]
+
+
+def _float64_columns(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    vals = np.ascontiguousarray(rows[:, 4:12]).view('<f8').reshape(-1, 1)
+    return np.zeros(rows.shape[0], dtype=np.int64), vals
+
+
+def _uint8_columns(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ints = rows[:, 4].astype(np.int64)
+    return ints, ints.astype(float).reshape(-1, 1)
+
+
+def _float64_array_fields(data: bytes) -> tuple[int, int, int]:
+    """(offset of the first float64, their count, layout.data_offset) of a little-endian CDR
+    std_msgs/Float64MultiArray, parsed strictly; CdrError if it is not one."""
+    end = len(data)
+    pos = 4
+
+    def u32() -> int:
+        nonlocal pos
+        pos = cdr._align(pos, 4)
+        if pos + 4 > end:
+            raise cdr.CdrError('truncated')
+        (value,) = struct.unpack_from('<I', data, pos)
+        pos += 4
+        return int(value)
+
+    dims = u32()
+    if 12 * dims > end:
+        raise cdr.CdrError('bad dimension count')
+    for _ in range(dims):
+        n = u32()                                         # label: length, bytes, NUL
+        if n < 1 or pos + n > end or data[pos + n - 1] != 0:
+            raise cdr.CdrError('bad string')
+        pos += n
+        u32()                                             # size
+        u32()                                             # stride
+    data_offset = u32()
+    count = u32()
+    if count:
+        pos = cdr._align(pos, 8)
+    start = pos
+    pos += 8 * count
+    if pos != end:
+        raise cdr.CdrError('truncated or trailing bytes')
+    return start, count, data_offset
+
+
+def _fast_decode(path: Path, info: BagInfo, wanted: Mapping[str, str]) -> dict[str, _Rows] | None:
+    """:func:`_decode_all`'s result read from the MCAP chunks and reduced by column
+    (:class:`_TemplateRows`); None where that cannot be vouched for (not an indexed MCAP,
+    a template the typestore reads otherwise, a payload it cannot read, a count other
+    than the index lists): the caller then reads through the typestore."""
+    out: dict[str, _Rows] = {}
+    for topic, kind in wanted.items():
+        rows = _Rows()
+        reducer: _TemplateRows | None = None
+        seen = 0
+        try:
+            for buf, starts, lengths, log_ns in _mcap_payloads(
+                    path, topic, (JOINT_STATE, FLOAT64_ARRAY, FLOAT64, UINT8)):
+                if not starts.shape[0]:
+                    continue
+                if reducer is None:
+                    first = bytes(buf[int(starts[0]):int(starts[0]) + int(lengths[0])])
+                    reducer = _TemplateRows.of(first, info.topics[topic].msgtype, kind)
+                    if reducer is None:
+                        return None
+                if reducer.reduce(buf, starts, lengths, log_ns, rows):
+                    return None
+                seen += int(starts.shape[0])
+        except _FastReadUnsupported:
+            return None
+        if seen != info.topics[topic].count:
+            return None
+        out[topic] = rows
+    return out
+
+
+def _decode_all(path: Path, wanted: Mapping[str, str], info: BagInfo | None = None
+                ) -> dict[str, _Rows]:
     """The messages of each topic in ``wanted`` (topic → kind, see :func:`_reduce`) reduced
     to :class:`_Rows` as they are read; BagError naming the topic, the count and the first
     log time if any message does not decode (a damaged bag: the figures made of it would
-    silently lack samples)."""
+    silently lack samples).  Read by column where it can be (:func:`_fast_decode`, the same
+    numbers), else message by message through the typestore."""
+    if info is not None and wanted:
+        fast_rows = _fast_decode(path, info, wanted)
+        if fast_rows is not None:
+            return fast_rows
     out: dict[str, _Rows] = {t: _Rows() for t in wanted}
     bad: Counter[str] = Counter()
     first_bad: dict[str, int] = {}
@@ -1551,13 +1770,14 @@ def read_truth(path: str | Path, *, namespace: str = '') -> TruthSeries:
         msg = f'{path}: no {state_t} topic: not a bag with ground truth (a simulated experiment)'
         raise BagError(msg)
     zone_t, v_t = prefix + topics.TRUTH_ZONE, prefix + topics.TRUTH_BACKLASH
-    data = _decode_all(path, {state_t: _JOINT_ROW, zone_t: _SCALAR_ROW, v_t: _SCALAR_ROW})
+    data = _decode_all(path, {t: k for t, k in ((state_t, _JOINT_ROW), (zone_t, _SCALAR_ROW),
+                                                (v_t, _SCALAR_ROW)) if t in info.topics}, info)
     if not data[state_t].count:
         msg = f'{path}: topic {state_t} has no messages'
         raise BagError(msg)
     names, stamps, ref_log, x = _joint_rows(data[state_t])
-    zone = _headerless(data[zone_t], ref_log, len(stamps), 0, np.int64)
-    v = _headerless(data[v_t], ref_log, len(stamps), math.nan, float)
+    zone = _headerless(data.get(zone_t, _Rows()), ref_log, len(stamps), 0, np.int64)
+    v = _headerless(data.get(v_t, _Rows()), ref_log, len(stamps), math.nan, float)
     order = np.argsort(stamps, kind='stable')
     return TruthSeries(stamps[order], names, x[order], zone[order], v[order])
 
@@ -1618,7 +1838,7 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
              EST_INNOVATION: _JOINT_ROW, topics.EST_ZONE_PROBABILITIES: _ARRAY_ROW}
     wanted = {f'/{ns}/{t}': kind for ns in spaces for t, kind in kinds.items()
               if covariance or t != topics.EST_COVARIANCE}
-    data = _decode_all(path, {t: k for t, k in wanted.items() if t in info.topics})
+    data = _decode_all(path, {t: k for t, k in wanted.items() if t in info.topics}, info)
     empty = _Rows()
     out: dict[str, EstimateSeries] = {}
     for ns in spaces:

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -292,6 +293,79 @@ def test_rows_keep_the_numbers_of_every_message_whatever_its_width() -> None:
     assert rows.table(4)[2].shape == (0, 4)
     empty = bags._Rows()
     assert empty.count == 0 and empty.table(3)[2].shape == (0, 3)
+
+
+def _odd_estimate_bag(path: Path) -> Path:
+    """An estimate bag as a recorder might leave it: most messages of one structure, some
+    not (other names or lengths, a covariance with a data_offset, an unpadded and a padded
+    uint8), a message missing here and there."""
+    types = bags.message_store().types
+    dim = types['std_msgs/msg/MultiArrayDimension']
+    names = ['x11', 'x12', 'x21', 'x22']
+    rng = np.random.default_rng(5)
+    with bags.BagWriter(path, custom_data={bags.META_FILTERS: json.dumps({'est': 'mkf'})}) as w:
+        for rel, kind in (('state', bags.JOINT_STATE), ('covariance', bags.FLOAT64_ARRAY),
+                          ('zone', bags.UINT8), ('backlash_output', bags.FLOAT64),
+                          ('innovation', bags.JOINT_STATE),
+                          ('zone_probabilities', bags.FLOAT64_ARRAY)):
+            w.add_topic(f'/est/{rel}', kind)
+        for k in range(400):
+            t = BASE + k * T_NS
+            x = rng.normal(size=4)
+            if k % 97 == 5:
+                w.write('/est/state', t, bags.joint_state(t, names[:3], position=x[:3]))
+            elif k != 7:
+                w.write('/est/state', t, bags.joint_state(
+                    t, names if k % 53 else ['a', 'b', 'c', 'd'], position=x,
+                    velocity=[] if k % 61 else [1.0]))
+            P = rng.normal(size=(4, 4))
+            if k % 41 == 3:
+                layout = types['std_msgs/msg/MultiArrayLayout'](
+                    dim=[dim(label='rows', size=4, stride=16)], data_offset=2)
+                w.write('/est/covariance', t, bags.serialize(types[bags.FLOAT64_ARRAY](
+                    layout=layout, data=np.concatenate([[9.0, 9.0], P.ravel()]))))
+            elif k != 11:
+                w.write('/est/covariance', t, bags.covariance_array(P))
+            z = bags.uint8(int(k % 3) + 1)
+            w.write('/est/zone', t, z if k % 29 else z + b'\x00\x00\x00')
+            w.write('/est/backlash_output', t, bags.float64(float(rng.normal())))
+            w.write('/est/innovation', t, bags.joint_state(
+                t, ['nu', 'S'], position=rng.normal(size=2 if k % 37 else 1)))
+            w.write('/est/zone_probabilities', t, bags.zone_probabilities_array(
+                rng.dirichlet([1.0, 1.0, 1.0])))
+    return path
+
+
+def test_estimates_read_by_column_equal_the_typestore_reads(tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """read_estimates / read_truth read MCAP payloads by column where a topic's template
+    holds (bags._fast_decode) and give exactly what reading every message through the
+    typestore gives: on an estimate bag with odd messages and on a simulated experiment."""
+    odd = _odd_estimate_bag(tmp_path / 'odd')
+    exp = _experiment(tmp_path, samples=300)
+    calls = []
+    original = bags._fast_decode
+
+    def spy(path: Path, info: Any, wanted: Any) -> Any:
+        out = original(path, info, wanted)
+        calls.append(out is not None)
+        return out
+    monkeypatch.setattr(bags, '_fast_decode', spy)
+    fast_est, fast_truth = bags.read_estimates(odd), bags.read_truth(exp)
+    assert calls == [True, True]                       # both by column
+    monkeypatch.setattr(bags, '_fast_decode', lambda *a: None)
+    slow_est, slow_truth = bags.read_estimates(odd), bags.read_truth(exp)
+    assert fast_est.keys() == slow_est.keys() == {'est'}
+    for a, b in ((fast_est['est'], slow_est['est']), (fast_truth, slow_truth)):
+        for f in a.__dataclass_fields__:
+            va, vb = getattr(a, f), getattr(b, f)
+            if isinstance(va, np.ndarray):
+                assert va.dtype == vb.dtype and np.array_equal(va, vb, equal_nan=True), f
+            else:
+                assert va == vb, f
+    e = fast_est['est']
+    assert len(e) == 400 - 1 - 5                       # one missing, five with 3 positions
+    assert np.isnan(e.P).any() and np.isnan(e.innovation).any()
 
 
 def test_placement_by_position_when_counts_match_else_by_nearest_log_time() -> None:
