@@ -902,6 +902,16 @@ def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_ST
     else — overlapping chunks, a chunk without indexes, a bad checksum — raises
     :class:`_FastReadUnsupported` (before or while reading; no payload is given twice).
     """
+    for per_topic in _mcap_payloads_many(path, [topic], msgtypes):
+        yield per_topic[topic]
+
+
+def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[str]
+                        ) -> Iterator[dict[str, tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                      np.ndarray]]]:
+    """:func:`_mcap_payloads` of several topics in one pass: per chunk (each read and
+    checked once) the payloads of every topic the chunk holds, each topic's chunks in the
+    order :func:`_mcap_payloads` gives them."""
     from rosbags.rosbag2 import Reader
 
     try:
@@ -912,23 +922,33 @@ def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_ST
     try:
         plan = []
         for storage in _storages(reader):
-            ids = _channel_ids(reader, storage, topic, msgtypes)
-            if not ids:
-                continue
-            if not storage.chunks:
-                raise _FastReadUnsupported('unindexed mcap')
-            chunks = [c for c in storage.chunks if any(c.channel_count.get(i, 0) for i in ids)]
-            chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
-            for a, b in zip(chunks, chunks[1:]):
-                if not (a.message_end_time < b.message_start_time or (
-                        a.message_end_time == b.message_start_time
-                        and a.chunk_start_offset < b.chunk_start_offset)):
-                    raise _FastReadUnsupported('overlapping chunks')
-            plan.append((Path(storage.path), ids, chunks))
-        for file, ids, chunks in plan:
+            groups = {}
+            order: dict[int, Any] = {}                # chunk offset → chunk, of any topic
+            for topic in names:
+                ids = _channel_ids(reader, storage, topic, msgtypes)
+                if not ids:
+                    continue
+                if not storage.chunks:
+                    raise _FastReadUnsupported('unindexed mcap')
+                chunks = [c for c in storage.chunks if any(c.channel_count.get(i, 0) for i in ids)]
+                chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+                for a, b in zip(chunks, chunks[1:]):
+                    if not (a.message_end_time < b.message_start_time or (
+                            a.message_end_time == b.message_start_time
+                            and a.chunk_start_offset < b.chunk_start_offset)):
+                        raise _FastReadUnsupported('overlapping chunks')
+                groups[topic] = (ids, {c.chunk_start_offset for c in chunks})
+                order.update((c.chunk_start_offset, c) for c in chunks)
+            if groups:
+                union = sorted(order.values(),
+                               key=lambda c: (c.message_start_time, c.chunk_start_offset))
+                plan.append((Path(storage.path), groups, union))
+        for file, groups, union in plan:
             with open(file, 'rb') as f:
-                for chunk in chunks:
-                    yield _chunk_payloads(f, chunk, ids)
+                for chunk in union:
+                    here = {t: ids for t, (ids, offsets) in groups.items()
+                            if chunk.chunk_start_offset in offsets}
+                    yield _chunk_split(f, chunk, here)
     except _FastReadUnsupported:
         raise
     except _reader_errors() as err:               # zlib.error among them
@@ -941,6 +961,14 @@ def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_ST
 def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One chunk's messages of channels ``ids``, as :func:`_mcap_payloads` gives them."""
+    return _chunk_split(f, chunk, {0: ids})[0]
+
+
+def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]]
+                 ) -> dict[Any, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """One chunk read, decompressed and checked once; per group (a topic's channel ids)
+    its messages, as :func:`_mcap_payloads` gives them."""
+    ids = set().union(*groups.values())
     f.seek(chunk.chunk_start_offset)
     head = f.read(9 + 28)
     if len(head) != 37:
@@ -1018,16 +1046,19 @@ def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
             a += 9 + rl
         if a != b:
             raise _FastReadUnsupported('records do not tile the chunk')
-    mine = np.zeros(owner.shape, dtype=bool)      # np.isin, without its np.unique (numpy.ma)
-    for cid in ids:
-        mine |= owner == cid
-    off, rlen = off[mine], rlen[mine]
-    logs = _u64(raw, off + 15).astype(np.int64) if off.size else np.zeros(0, dtype=np.int64)
-    keep = (logs >= start) & (logs <= end)    # as rosbags: [message_start_time, end + 1)
-    off, rlen, logs = off[keep], rlen[keep], logs[keep]
-    order = np.argsort(logs, kind='stable')   # by log time, ties in file order
-    off, rlen, logs = off[order], rlen[order], logs[order]
-    return raw, off + cdr.MESSAGE_HEADER, rlen - 22, logs
+    out = {}
+    for key, group in groups.items():
+        mine = np.zeros(owner.shape, dtype=bool)  # np.isin, without its np.unique (numpy.ma)
+        for cid in group:
+            mine |= owner == cid
+        g_off, g_len = off[mine], rlen[mine]
+        logs = _u64(raw, g_off + 15).astype(np.int64) if g_off.size else np.zeros(0, dtype=np.int64)
+        keep = (logs >= start) & (logs <= end)    # as rosbags: [message_start_time, end + 1)
+        g_off, g_len, logs = g_off[keep], g_len[keep], logs[keep]
+        order = np.argsort(logs, kind='stable')   # by log time, ties in file order
+        g_off, g_len, logs = g_off[order], g_len[order], logs[order]
+        out[key] = (raw, g_off + cdr.MESSAGE_HEADER, g_len - 22, logs)
+    return out
 
 
 # --------------------------------------------------------------------------- damaged MCAP files
@@ -1639,30 +1670,29 @@ def _fast_decode(path: Path, info: BagInfo, wanted: Mapping[str, str]) -> dict[s
     (:class:`_TemplateRows`); None where that cannot be vouched for (not an indexed MCAP,
     a template the typestore reads otherwise, a payload it cannot read, a count other
     than the index lists): the caller then reads through the typestore."""
-    out: dict[str, _Rows] = {}
-    for topic, kind in wanted.items():
-        rows = _Rows()
-        reducer: _TemplateRows | None = None
-        seen = 0
-        try:
-            for buf, starts, lengths, log_ns in _mcap_payloads(
-                    path, topic, (JOINT_STATE, FLOAT64_ARRAY, FLOAT64, UINT8)):
+    rows = {t: _Rows() for t in wanted}
+    reducers: dict[str, _TemplateRows] = {}
+    seen: Counter[str] = Counter()
+    types = (JOINT_STATE, FLOAT64_ARRAY, FLOAT64, UINT8)
+    try:
+        for per_topic in _mcap_payloads_many(path, list(wanted), types):
+            for topic, (buf, starts, lengths, log_ns) in per_topic.items():
                 if not starts.shape[0]:
                     continue
-                if reducer is None:
+                if topic not in reducers:
                     first = bytes(buf[int(starts[0]):int(starts[0]) + int(lengths[0])])
-                    reducer = _TemplateRows.of(first, info.topics[topic].msgtype, kind)
+                    reducer = _TemplateRows.of(first, info.topics[topic].msgtype, wanted[topic])
                     if reducer is None:
                         return None
-                if reducer.reduce(buf, starts, lengths, log_ns, rows):
+                    reducers[topic] = reducer
+                if reducers[topic].reduce(buf, starts, lengths, log_ns, rows[topic]):
                     return None
-                seen += int(starts.shape[0])
-        except _FastReadUnsupported:
-            return None
-        if seen != info.topics[topic].count:
-            return None
-        out[topic] = rows
-    return out
+                seen[topic] += int(starts.shape[0])
+    except _FastReadUnsupported:
+        return None
+    if any(seen[t] != info.topics[t].count for t in wanted):
+        return None
+    return rows
 
 
 def _decode_all(path: Path, wanted: Mapping[str, str], info: BagInfo | None = None
