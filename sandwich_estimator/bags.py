@@ -831,20 +831,22 @@ def _decompress(data: bytes, compression: str, size: int) -> bytes:
     if compression == '':
         return data
     if compression == 'zstd':
+        # the decompressor rosbags brings and scan_mcap uses (one zstd module loaded, not
+        # two: ≈ 0.7 MB of resident code); zstandard only where it is missing
         try:
-            import zstandard
-        except ImportError:  # pragma: no cover - rosbags brings backports.zstd
             if sys.version_info >= (3, 14):
                 from compression import zstd  # type: ignore[import-not-found]
             else:
                 from backports import zstd  # type: ignore[import-not-found,no-redef]
-            d = zstd.ZstdDecompressor()          # bounded: a lying size cannot blow up
-            out = bytes(d.decompress(data, max_length=size))
-            if not d.eof or d.unused_data:
-                msg = f'the data does not decompress to {size} bytes'
-                raise ValueError(msg)
-            return out
-        return bytes(zstandard.ZstdDecompressor().decompress(data, max_output_size=size))
+        except ImportError:  # pragma: no cover - rosbags depends on backports.zstd
+            import zstandard
+            return bytes(zstandard.ZstdDecompressor().decompress(data, max_output_size=size))
+        d = zstd.ZstdDecompressor()              # bounded: a lying size cannot blow up
+        out = bytes(d.decompress(data, max_length=size))
+        if not d.eof or d.unused_data:
+            msg = f'the data does not decompress to {size} bytes'
+            raise ValueError(msg)
+        return out
     if compression == 'lz4':
         from lz4.frame import LZ4FrameDecompressor  # type: ignore[import-untyped]
         return bytes(LZ4FrameDecompressor().decompress(data, max_length=size))
