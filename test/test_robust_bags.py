@@ -560,11 +560,12 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
 
 @pytest.mark.xfail(strict=True, reason=(
     'not reached for a 0.8 MB bag: a successful read costs a working set of one block above '
-    'the small-bag baseline (measured 2026-12-15 in these forks: estimate +0.6-3.4 MiB, +4.2-4.5 MiB where a '
-    'flipped message index sends it through rosbags, which expands a 1 MiB chunk about 8x; '
-    'identify +0.2-1.2 MiB, the replay source +0.1-2.2 MiB, evaluate below the baseline, '
-    'plot of a 1.2 MB estimate bag +5.8 MiB); test_fastbag checks that estimate\'s does '
-    'not grow with the bag'))
+    'the small-bag baseline (measured 2026-12-15 in these forks: estimate +1.9 MiB, +5.0-5.2 '
+    'MiB where a flipped message index sends it through rosbags, which expands a 1 MiB chunk '
+    'about 8x, as evaluate +2.9 and identify +2.5 MiB there; the replay source, which reads '
+    'through rosbags, +4.3-7.0 MiB; evaluate and identify otherwise -0.6-0.4 MiB, an estimate '
+    'bag evaluated +0.9 MiB and plotted +1.3 MiB for 1.2 MB); test_fastbag checks that '
+    "estimate's does not grow with the bag"))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
