@@ -1544,7 +1544,7 @@ class _TemplateRows:
                 names = lay.names
                 extract = partial(_joint_columns, off=off, count=count)
             elif kind == _ARRAY_ROW and msgtype == FLOAT64_ARRAY:
-                start, count, data_offset = _float64_array_fields(template)
+                start, count, data_offset = cdr.float64_array_layout(template)
                 variable[start:start + 8 * count] = True
                 extract = partial(_array_columns, start=start, count=count,
                                   skip=min(data_offset, count))
@@ -1577,9 +1577,9 @@ class _TemplateRows:
         could not read (they are left out, as the typestore path counts them)."""
         n = starts.shape[0]
         ok = lengths == self.length
-        idx = np.flatnonzero(ok)
+        idx = np.flatnonzero(ok)                  # the payloads of the template's length
+        M = cdr.gather(buf, starts[idx], self.length)
         if idx.shape[0]:
-            M = cdr.gather(buf, starts[idx], self.length)
             ok[idx] = np.all(M[:, self.fixed] == self.expect, axis=1)
         bad = 0
         k = 0
@@ -1587,9 +1587,9 @@ class _TemplateRows:
         for a, b in zip(edges[:-1].tolist(), edges[1:].tolist()):
             if a >= n:
                 break
-            if ok[a]:
-                M = cdr.gather(buf, starts[a:b], self.length)
-                ints, vals = self.extract(M)
+            if ok[a]:                             # a run of conforming payloads: rows of M
+                at = int(np.searchsorted(idx, a))
+                ints, vals = self.extract(M[at:at + b - a])
                 rows.add_many(log_ns[a:b], ints, vals, self.names)
             else:
                 for j in range(a, b):
@@ -1629,42 +1629,6 @@ def _float64_columns(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _uint8_columns(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ints = rows[:, 4].astype(np.int64)
     return ints, ints.astype(float).reshape(-1, 1)
-
-
-def _float64_array_fields(data: bytes) -> tuple[int, int, int]:
-    """(offset of the first float64, their count, layout.data_offset) of a little-endian CDR
-    std_msgs/Float64MultiArray, parsed strictly; CdrError if it is not one."""
-    end = len(data)
-    pos = 4
-
-    def u32() -> int:
-        nonlocal pos
-        pos = cdr._align(pos, 4)
-        if pos + 4 > end:
-            raise cdr.CdrError('truncated')
-        (value,) = struct.unpack_from('<I', data, pos)
-        pos += 4
-        return int(value)
-
-    dims = u32()
-    if 12 * dims > end:
-        raise cdr.CdrError('bad dimension count')
-    for _ in range(dims):
-        n = u32()                                         # label: length, bytes, NUL
-        if n < 1 or pos + n > end or data[pos + n - 1] != 0:
-            raise cdr.CdrError('bad string')
-        pos += n
-        u32()                                             # size
-        u32()                                             # stride
-    data_offset = u32()
-    count = u32()
-    if count:
-        pos = cdr._align(pos, 8)
-    start = pos
-    pos += 8 * count
-    if pos != end:
-        raise cdr.CdrError('truncated or trailing bytes')
-    return start, count, data_offset
 
 
 def _fast_decode(path: Path, info: BagInfo, wanted: Mapping[str, str]) -> dict[str, _Rows] | None:

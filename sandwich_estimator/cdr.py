@@ -98,6 +98,58 @@ def _align(pos: int, size: int) -> int:
     return 4 + (rel + size - 1) // size * size
 
 
+class _Cursor:
+    """Strict little-endian CDR reading from the end of the encapsulation header on; every
+    malformed field is a CdrError."""
+
+    def __init__(self, buf: bytes, pos: int) -> None:
+        self.buf = buf
+        self.end = len(buf)
+        self.pos = pos
+
+    def u32(self) -> int:
+        self.pos = _align(self.pos, 4)
+        if self.pos + 4 > self.end:
+            msg = 'truncated'
+            raise CdrError(msg)
+        (value,) = struct.unpack_from('<I', self.buf, self.pos)
+        self.pos += 4
+        return int(value)
+
+    def string(self) -> str:
+        n = self.u32()
+        if n < 1 or self.pos + n > self.end or self.buf[self.pos + n - 1] != 0:
+            msg = 'bad string'
+            raise CdrError(msg)
+        try:
+            text = self.buf[self.pos:self.pos + n - 1].decode('utf-8')
+        except UnicodeDecodeError as err:
+            raise CdrError(str(err)) from err
+        if '\x00' in text:
+            msg = 'NUL inside a string'
+            raise CdrError(msg)
+        self.pos += n
+        return text
+
+    def doubles(self) -> tuple[int, int]:
+        """A float64 sequence: (offset of its first element, count)."""
+        count = self.u32()
+        if count == 0:
+            return self.pos, 0
+        self.pos = _align(self.pos, 8)
+        if self.pos + 8 * count > self.end:
+            msg = 'truncated'
+            raise CdrError(msg)
+        start = self.pos
+        self.pos += 8 * count
+        return start, count
+
+    def done(self) -> None:
+        if self.pos != self.end:
+            msg = 'trailing bytes'
+            raise CdrError(msg)
+
+
 def joint_state_layout(data: bytes | memoryview) -> JointStateLayout:
     """Parse a little-endian CDR sensor_msgs/JointState strictly; CdrError if it is not one."""
     buf = bytes(data)
@@ -106,61 +158,41 @@ def joint_state_layout(data: bytes | memoryview) -> JointStateLayout:
         msg = 'not little-endian CDR'
         raise CdrError(msg)
     sec, nanosec = struct.unpack_from('<iI', buf, 4)
-    pos = 12
-
-    def u32() -> int:
-        nonlocal pos
-        pos = _align(pos, 4)
-        if pos + 4 > end:
-            msg = 'truncated'
-            raise CdrError(msg)
-        (value,) = struct.unpack_from('<I', buf, pos)
-        pos += 4
-        return int(value)
-
-    def string() -> str:
-        nonlocal pos
-        n = u32()
-        if n < 1 or pos + n > end or buf[pos + n - 1] != 0:
-            msg = 'bad string'
-            raise CdrError(msg)
-        try:
-            text = buf[pos:pos + n - 1].decode('utf-8')
-        except UnicodeDecodeError as err:
-            raise CdrError(str(err)) from err
-        if '\x00' in text:
-            msg = 'NUL inside a string'
-            raise CdrError(msg)
-        pos += n
-        return text
-
-    def doubles() -> tuple[int, int]:
-        nonlocal pos
-        count = u32()
-        if count == 0:
-            return pos, 0
-        pos = _align(pos, 8)
-        if pos + 8 * count > end:
-            msg = 'truncated'
-            raise CdrError(msg)
-        start = pos
-        pos += 8 * count
-        return start, count
-
-    frame_id = string()
-    count = u32()
-    if 4 * count > end - pos:
+    cur = _Cursor(buf, 12)
+    frame_id = cur.string()
+    count = cur.u32()
+    if 4 * count > end - cur.pos:
         msg = 'bad name count'
         raise CdrError(msg)
-    names = tuple(string() for _ in range(count))
-    position = doubles()
-    velocity = doubles()
-    effort = doubles()
-    if pos != end:
-        msg = 'trailing bytes'
-        raise CdrError(msg)
+    names = tuple(cur.string() for _ in range(count))
+    position = cur.doubles()
+    velocity = cur.doubles()
+    effort = cur.doubles()
+    cur.done()
     return JointStateLayout(end, int(sec), int(nanosec), frame_id, names, position, velocity,
                             effort)
+
+
+def float64_array_layout(data: bytes | memoryview) -> tuple[int, int, int]:
+    """Parse a little-endian CDR std_msgs/Float64MultiArray strictly: (offset of the first
+    float64 of ``data``, their count, ``layout.data_offset``); CdrError if it is not one."""
+    buf = bytes(data)
+    if len(buf) < 12 or buf[:4] != CDR_LE:
+        msg = 'not little-endian CDR'
+        raise CdrError(msg)
+    cur = _Cursor(buf, 4)
+    dims = cur.u32()
+    if 12 * dims > len(buf) - cur.pos:
+        msg = 'bad dimension count'
+        raise CdrError(msg)
+    for _ in range(dims):
+        cur.string()                                      # label
+        cur.u32()                                         # size
+        cur.u32()                                         # stride
+    data_offset = cur.u32()
+    start, count = cur.doubles()
+    cur.done()
+    return start, count, data_offset
 
 
 class JointParse(NamedTuple):
