@@ -249,23 +249,15 @@ def loop() -> Callable[..., tuple[float, float]] | None:
 
 
 def _self_check(fn: Callable[..., tuple[float, float]]) -> str:
-    """'' if ``fn`` gives the pure-Python loop's numbers bit for bit on a small switched
-    case (two orders, every zone, a missing measurement, each mode), else what differs: a
+    """'' if ``fn`` gives the pure-Python loop's numbers bit for bit on a short switched
+    run of the X axis model (every zone, a missing measurement, each mode), else what differs: a
     compiler that fuses or reorders operations is caught here, not in the results."""
-    from .fast import MODE_CODES, _kernel_loop
+    from .fast import MODE_CODES, KernelSpec, _kernel_loop
+    from .model import load_model
 
-    n1, n = 2, 4
-    A = np.zeros((4, n, n))
-    for z in range(4):
-        A[z, :2, :2] = [[0.0, 1.0], [0.41, 0.09]]
-        A[z, 2:, 2:] = [[0.0, 1.0], [0.5, 0.48]]
-        if z != 2:
-            A[z, 2:, :2] = np.outer([1.0, 0.63], [1.0, 0.0]) * (0.99 if z == 3 else 1.0)
-    B = np.array([0.16, 0.26, 0.0, 0.0])
-    C = np.array([0.0, 0.0, 1.0, 0.0])
-    C1 = np.array([1.0, 0.0])
-    B22 = np.array([1.0, 0.63])
-    Q = np.eye(n) * 1e-4 + 1e-6
+    model = load_model('xaxis')
+    sp = KernelSpec.of(model, model.Q + 1e-6, 1e-3)      # a Q with off-diagonal terms
+    n = sp.n
     N = 60
     k = np.arange(N)
     U = np.sign(np.sin(k * 0.3)) * 2.0
@@ -280,8 +272,8 @@ def _self_check(fn: Callable[..., tuple[float, float]]) -> str:
             P = np.eye(n)
             o = [np.empty((N, n)), np.empty((N, n, n)), np.empty(N, dtype=np.int64),
                  np.empty(N), np.empty(N), np.empty(N), np.empty(N, dtype=np.bool_)]
-            end = loop(mode, A, B, C, C1, B22, B22 * -0.11, B22 * 0.15, Q, 1e-3, 1.0, 0.99,
-                       0.11, 0.15, n1, x, P, 0.0, 0.0, U, Y, TZ, TV, *o)
+            end = loop(mode, sp.A, sp.B, sp.C, sp.C1, sp.B22, sp.eta1, sp.eta3, sp.Q, sp.R,
+                       sp.m1, sp.m2, sp.D1, sp.D2, sp.n1, x, P, 0.0, 0.0, U, Y, TZ, TV, *o)
             outs.append((end, x, P, o))
         (e1, x1, P1, o1), (e2, x2, P2, o2) = outs
         same = e1 == e2 and all(np.array_equal(a, b, equal_nan=True)
