@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import signal
 import statistics
 import subprocess
@@ -150,6 +151,41 @@ def test_sigterm_ends_both_cleanly_in_an_axis_namespace(ros_install: Any, tmp_pa
     for p in (sim, est):
         _clean_exit(p, codes[p.name])
     assert all(math.isfinite(v) for m in state.messages for v in m.position)
+
+
+def test_sigusr1_prints_the_stacks_of_a_running_node_which_goes_on(ros_install: Any,
+                                                                   tmp_path: Path) -> None:
+    """``kill -USR1`` makes a node print where each thread is (what
+    :meth:`NodeProcess.stacks` reports for a process that does not end); the node goes on
+    estimating and still ends cleanly."""
+    domain = fresh_domain_id()
+    env = domain_env(domain, ros_install.env)
+    with Harness(domain_id=domain) as h:
+        state = h.collect(JointState, '/estimator/state')
+        est = NodeProcess('estimator', [ros_install.exe('estimator_node')],
+                          log_dir=tmp_path, env=env, cwd=tmp_path)
+        sim = NodeProcess('simulator', [ros_install.exe('simulator_node'),
+                                        '--ros-args', '-p', 'speed_factor:=4.0'],
+                          log_dir=tmp_path, env=env, cwd=tmp_path)
+        codes: dict[str, int] = {}
+        try:
+            h.spin_until(lambda: _alive(sim, est) and len(state) >= 20, timeout_sec=30.0,
+                         what='estimates on /estimator/state')
+            report = est.stacks()
+            h.spin_until(lambda: 'most recent call first' in est.stderr(), timeout_sec=10.0,
+                         what='the Python stacks on stderr')
+            before = len(state)
+            h.spin_until(lambda: _alive(sim, est) and len(state) >= before + 20,
+                         timeout_sec=30.0, what='estimates after SIGUSR1')
+        finally:
+            for p in (sim, est):
+                codes[p.name] = p.stop(signal.SIGINT)
+    assert 'spin_until_signal' in est.stderr(), est.describe()
+    assert 'native stacks' in report
+    if shutil.which('gdb') is not None:
+        assert '\nThread 1 ' in report and '\n#0 ' in report, report[-3000:]
+    for p in (sim, est):
+        _clean_exit(p, codes[p.name])
 
 
 # --------------------------------------------------------------------------- the commands

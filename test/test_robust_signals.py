@@ -101,14 +101,14 @@ def test_sigint_and_sigterm_at_full_rate_exit_cleanly_within_two_seconds(
                     waiters[-1].start()
                 # the test's subscription goes on taking /diagnostics meanwhile, as a
                 # subscriber in use does (the exiting node flushes its last messages to it)
-                h.spin_until(lambda: not any(w.is_alive() for w in waiters),
+                h.spin_until(lambda ws=waiters: not any(w.is_alive() for w in ws),
                              timeout_sec=EXIT_WITHIN_SEC + 10.0, what='the exits')
                 for w in waiters:
                     w.join()
                 for p in pair:
                     if p.name not in times:
                         raise AssertionError(f'{p.name} still running {EXIT_WITHIN_SEC + 8:g} s '
-                                             f'after its signal\n{p.describe()}')
+                                             f'after its signal\n{p.describe()}\n{p.stacks()}')
         finally:
             for p in procs:
                 if p.returncode is None:

@@ -121,6 +121,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
     node's publishers' last messages to be acknowledged (:func:`flush_publishers`) before
     the node is destroyed.
     """
+    import faulthandler
     import sys
 
     import rclpy
@@ -129,6 +130,9 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
 
     from ..errors import SandwichError
 
+    # SIGUSR1 prints every thread's Python stack to stderr (at once, even while a thread is
+    # in C code), so that `kill -USR1 <pid>` shows where a stuck node is
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
     with signals_noted() as pending:        # see there: a signal ends it between callbacks
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         try:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import itertools
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -338,6 +339,27 @@ class NodeProcess:
         """Command, exit code and the tail of stderr, for assertion messages."""
         return (f'{self.name}: {" ".join(self.cmd)} → exit {self.returncode}\n'
                 f'--- stderr ---\n{self.stderr()[-3000:]}')
+
+    def stacks(self, timeout_sec: float = 60.0) -> str:
+        """Where a hung process is: its Python stacks (the node executables dump them on
+        SIGUSR1, see :func:`sandwich_estimator.ros.run_node`) and, when ``gdb`` is there,
+        the native stack of every thread; for the report of a process that does not end.
+        '' once it has ended."""
+        if self.popen.poll() is not None:
+            return ''
+        self.popen.send_signal(signal.SIGUSR1)      # a C-level handler: works even in C code
+        native = '(no gdb here)'
+        gdb = shutil.which('gdb')
+        if gdb is not None:
+            try:
+                run = subprocess.run([gdb, '-p', str(self.popen.pid), '-batch', '-nx',
+                                      '-ex', 'thread apply all bt 30'], capture_output=True,
+                                     text=True, timeout=timeout_sec, check=False)
+                native = run.stdout[-30000:] or run.stderr[-2000:]
+            except (OSError, subprocess.TimeoutExpired) as err:
+                native = f'(gdb failed: {err})'
+        return (f'--- {self.name}: Python stacks (stderr tail) ---\n{self.stderr()[-6000:]}\n'
+                f'--- {self.name}: native stacks ---\n{native}')
 
 
 def python_module_cmd(module: str, *ros_args: str) -> list[str]:
