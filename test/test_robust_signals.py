@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -124,10 +125,40 @@ def test_sigint_and_sigterm_at_full_rate_exit_cleanly_within_two_seconds(
     summary = ', '.join(f'{name}: {len(t)} runs, exit after median {np.median(t):.3f} s, p90 '
                         f'{np.quantile(t, 0.9):.3f} s, max {max(t):.3f} s'
                         for name, t in by_signal.items())
-    print(f'{summary}; {elapsed:.1f} s in all for {len(procs)} processes, waves of {WAVE}')
+    # a DDS teardown cut short by the exit deadline (ros.arm_exit_deadline) leaves its stacks
+    cut = [p.name for p in procs if 'Timeout (' in p.stderr()]
+    print(f'{summary}; {elapsed:.1f} s in all for {len(procs)} processes, waves of {WAVE}; '
+          f'teardown cut short by the exit deadline: {len(cut)} {cut}')
     for p, sig in zip(procs, signals):
         assert p.returncode == 0, f'{sig.name}: {p.describe()}'
         assert 'Traceback' not in p.stderr() + p.stdout(), p.describe()
         assert times[p.name] <= EXIT_WITHIN_SEC, (f'{p.name} took {times[p.name]:.3f} s to end '
                                                   f'after {sig.name}')
     assert all(len(t) == RUNS_PER_SIGNAL for t in by_signal.values())
+
+
+# --------------------------------------------------------------------------- the exit deadline
+
+DEADLINE_SCRIPT = """
+import sys, threading
+from sandwich_estimator.ros import arm_exit_deadline
+print(arm_exit_deadline(float(sys.argv[1]), code=int(sys.argv[2])), flush=True)
+if sys.argv[3] == 'hang':
+    threading.Event().wait()        # a teardown that never returns
+sys.exit(5)
+"""
+
+
+@pytest.mark.parametrize('code', [0, 3])
+def test_the_exit_deadline_ends_a_process_whose_teardown_hangs(code: int) -> None:
+    """Once armed, the process ends with ``code`` when the deadline passes, after printing
+    its threads' stacks; a process that ends first keeps its own exit code and prints none."""
+    hung = subprocess.run([sys.executable, '-c', DEADLINE_SCRIPT, '0.4', str(code), 'hang'],
+                          capture_output=True, text=True, timeout=30, check=False)
+    assert hung.stdout.split() == ['timer'], hung.stdout
+    assert hung.returncode == code, hung.stderr
+    assert 'Timeout (' in hung.stderr and 'most recent call first' in hung.stderr
+    assert "in wait" in hung.stderr and 'Traceback' not in hung.stderr
+    ended = subprocess.run([sys.executable, '-c', DEADLINE_SCRIPT, '5', str(code), 'end'],
+                           capture_output=True, text=True, timeout=30, check=False)
+    assert ended.returncode == 5 and ended.stderr == '', ended.stderr

@@ -9,6 +9,7 @@ and :mod:`sandwich_estimator.pipeline`.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import signal
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -109,9 +110,89 @@ def flush_publishers(node: Any, timeout_sec: float = 0.5) -> bool:
     return acked
 
 
+#: at most this long for a node's publishers' last messages to be acknowledged at its exit
+FLUSH_SEC = 0.5
+#: what is left of a node's exit once its own work is done (a recorder's bag finished, the
+#: last messages acknowledged) gets this long: destroying the node and its DDS participant,
+#: rclpy's shutdown and the interpreter's exit take 0.1-0.4 s, up to ~1 s on a loaded machine
+TEARDOWN_DEADLINE_SEC = 1.2
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [('tv_sec', ctypes.c_long), ('tv_nsec', ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [('it_interval', _Timespec), ('it_value', _Timespec)]
+
+
+class _SigevThread(ctypes.Structure):
+    _fields_ = [('function', ctypes.c_void_p), ('attribute', ctypes.c_void_p)]
+
+
+class _SigevUnion(ctypes.Union):
+    _fields_ = [('pad', ctypes.c_int * 12), ('tid', ctypes.c_int), ('thread', _SigevThread)]
+
+
+class _Sigevent(ctypes.Structure):      # glibc's struct sigevent (64 bytes on Linux)
+    _fields_ = [('sigev_value', ctypes.c_void_p), ('sigev_signo', ctypes.c_int),
+                ('sigev_notify', ctypes.c_int), ('un', _SigevUnion)]
+
+
+_SIGEV_THREAD = 2
+_CLOCK_MONOTONIC = 1
+#: the armed timer (kept so that nothing frees it); see :func:`arm_exit_deadline`
+_DEADLINE: list[Any] = []
+
+
+def arm_exit_deadline(seconds: float = TEARDOWN_DEADLINE_SEC, code: int = 0) -> str:
+    """End this process with ``code`` in ``seconds`` from now, unless it has ended by then;
+    called once a node's own work is done, before the middleware's teardown.
+
+    Once in some thousand exits under load, tearing down the DDS participant never returned
+    (CI: an estimator still running 10 s after SIGINT, with its work done). That teardown
+    runs in C++ and holds the GIL, so no Python thread could act; a POSIX timer whose expiry
+    calls libc's ``_exit(code)`` on a thread of its own does (glibc's SIGEV_THREAD). Just
+    before it, faulthandler prints every thread's Python stack to stderr under
+    ``Timeout (0:00:01.650000)!``: that is what a cut-short exit leaves. What is given up is
+    the participant's goodbye (other nodes see it leave after its lease) and the removal of
+    its shared-memory files (they stay in /dev/shm, as after a SIGKILL).
+
+    Returns how it was armed: ``'timer'``, or ``'faulthandler'`` where there is no
+    ``timer_create`` (that one ends the process with code 1), or ``''`` when ``seconds``
+    is not positive.
+    """
+    import faulthandler
+    import sys
+
+    if not seconds > 0:
+        return ''
+    warn = max(0.01, seconds - 0.05)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        event = _Sigevent(sigev_value=code or None, sigev_notify=_SIGEV_THREAD)
+        event.un.thread.function = ctypes.cast(libc._exit, ctypes.c_void_p).value
+        timer = ctypes.c_void_p()
+        if libc.timer_create(_CLOCK_MONOTONIC, ctypes.byref(event), ctypes.byref(timer)) != 0:
+            raise OSError(ctypes.get_errno(), 'timer_create failed')
+        whole = int(seconds)
+        spec = _Itimerspec(it_value=_Timespec(whole, int((seconds - whole) * 1e9)))
+        if libc.timer_settime(timer, 0, ctypes.byref(spec), None) != 0:
+            raise OSError(ctypes.get_errno(), 'timer_settime failed')
+    except (OSError, AttributeError, ValueError):
+        faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
+        return 'faulthandler'
+    _DEADLINE.append((timer, event))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    faulthandler.dump_traceback_later(warn, exit=False, file=sys.stderr)
+    return 'timer'
+
+
 def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
              done: Callable[[Any], Callable[[], bool] | None] | None = None,
-             after_spin: Callable[[Any], None] | None = None, flush: bool = True) -> int:
+             after_spin: Callable[[Any], None] | None = None, flush: bool = True,
+             finish: Callable[[Any], None] | None = None) -> int:
     """The ``main()`` of a node: build it, spin until SIGINT/SIGTERM, shut down; the exit code.
 
     A start-up error the user can fix (a bad parameter or model) prints one ``ERROR: ...``
@@ -119,7 +200,9 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
     condition that also ends the spin (:func:`spin_until_signal`), or None; ``after_spin
     (node)``: called once the spin ended without an exception; ``flush``: wait for the
     node's publishers' last messages to be acknowledged (:func:`flush_publishers`) before
-    the node is destroyed.
+    the node is destroyed; ``finish(node)``: the rest of the node's own work (a recorder
+    finishes its bag), first.  After a clean spin, the flush and the middleware's teardown
+    then get :data:`FLUSH_SEC` + :data:`TEARDOWN_DEADLINE_SEC` (:func:`arm_exit_deadline`).
     """
     import faulthandler
     import sys
@@ -141,15 +224,21 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
             print(f'ERROR: {err}', file=sys.stderr)
             rclpy.try_shutdown()
             return 2
+        clean = False
         try:
             spin_until_signal(node, pending, done=None if done is None else done(node))
             if after_spin is not None:
                 after_spin(node)
+            clean = True
         except (KeyboardInterrupt, ExternalShutdownException):
-            pass
+            clean = True
         finally:
-            if flush:
-                flush_publishers(node)      # the last messages reach every subscriber
+            if finish is not None:
+                finish(node)
+            if clean:                       # an error's traceback and exit code stay its own
+                arm_exit_deadline(TEARDOWN_DEADLINE_SEC + (FLUSH_SEC if flush else 0.0))
+            if flush:                       # the last messages reach every subscriber
+                flush_publishers(node, FLUSH_SEC)
             node.destroy_node()
             rclpy.try_shutdown()
     return 0

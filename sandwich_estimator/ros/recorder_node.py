@@ -279,7 +279,7 @@ def main(args: list[str] | None = None) -> int:
 
     # destroy_node finishes the bag; the recorder has no topics of its own to flush
     return run_node(RecorderNode, args, done=lambda node: node.finished.is_set,
-                    after_spin=take_rest, flush=False)
+                    after_spin=take_rest, flush=False, finish=lambda node: node.close())
 
 
 if __name__ == '__main__':

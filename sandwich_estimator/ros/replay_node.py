@@ -298,7 +298,7 @@ def main(args: list[str] | None = None) -> int:
             return node.finished.is_set
         return None
 
-    return run_node(ReplayNode, args, done=until_done)
+    return run_node(ReplayNode, args, done=until_done, finish=lambda node: node.stop())
 
 
 if __name__ == '__main__':
