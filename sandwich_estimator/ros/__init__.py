@@ -202,7 +202,10 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, *,
     node's publishers' last messages to be acknowledged (:func:`flush_publishers`) before
     the node is destroyed; ``finish(node)``: the rest of the node's own work (a recorder
     finishes its bag), first.  After a clean spin, the flush and the middleware's teardown
-    then get :data:`FLUSH_SEC` + :data:`TEARDOWN_DEADLINE_SEC` (:func:`arm_exit_deadline`).
+    then get :data:`FLUSH_SEC` + :data:`TEARDOWN_DEADLINE_SEC` (:func:`arm_exit_deadline`):
+    that deadline stays armed after the return, to cover the interpreter's exit too, so this
+    is an executable's ``main`` (the process ends within that time); a program that goes on
+    after one node builds the node class itself.
     """
     import faulthandler
     import sys
