@@ -149,9 +149,11 @@ def arm_exit_deadline(seconds: float = TEARDOWN_DEADLINE_SEC, code: int = 0) -> 
     """End this process with ``code`` in ``seconds`` from now, unless it has ended by then;
     called once a node's own work is done, before the middleware's teardown.
 
-    Once in some thousand exits under load, tearing down the DDS participant never returned
-    (CI: an estimator still running 10 s after SIGINT, with its work done). That teardown
-    runs in C++ and holds the GIL, so no Python thread could act; a POSIX timer whose expiry
+    CI once saw one estimator of 40 still running 10 s after SIGINT, its start-up line its
+    only output (about 2300 exits here, under load too, did not reproduce it). The Python
+    side of the exit is bounded everywhere; what is not is the C++ teardown (the node's and
+    the DDS participant's destruction, rclpy's shutdown, the interpreter's exit), and rclpy
+    holds the GIL through it, so no Python thread could act. A POSIX timer whose expiry
     calls libc's ``_exit(code)`` on a thread of its own does (glibc's SIGEV_THREAD). Just
     before it, faulthandler prints every thread's Python stack to stderr under
     ``Timeout (0:00:01.650000)!``: that is what a cut-short exit leaves. What is given up is
