@@ -960,12 +960,6 @@ def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[s
             reader_cm.__exit__(None, None, None)
 
 
-def _chunk_payloads(f: Any, chunk: Any, ids: set[int]
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One chunk's messages of channels ``ids``, as :func:`_mcap_payloads` gives them."""
-    return _chunk_split(f, chunk, {0: ids})[0]
-
-
 def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]]
                  ) -> dict[Any, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """One chunk read, decompressed and checked once; per group (a topic's channel ids)
