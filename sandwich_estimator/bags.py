@@ -542,15 +542,101 @@ def bag_info(path: str | Path) -> BagInfo:
                    {str(k): str(v) for k, v in custom.items()})
 
 
-def iter_raw(path: str | Path, wanted: Iterable[str] | None = None
+def iter_raw(path: str | Path, wanted: Iterable[str] | None = None, *, fast: bool = True
              ) -> Iterator[tuple[str, str, int, bytes]]:
-    """``(topic, msgtype, log_time_ns, cdr bytes)`` in log-time order; errors are BagError,
-    also (after the last message) if a topic gave other than the count its index lists."""
+    """``(topic, msgtype, log_time_ns, cdr bytes)`` in log-time order, the order rosbags'
+    reader gives; errors are BagError, also (after the last message) if a topic gave
+    other than the count its index lists.
+
+    ``fast`` (default): an MCAP bag's chunks are read directly, one at a time
+    (:func:`_mcap_payloads_many`, its records walked where its message index is damaged),
+    so memory is one chunk's; rosbags' reader holds each chunk's messages as objects
+    (measured: ≈ 8× the chunk).  Where that cannot give rosbags' order (chunks that
+    overlap in time, an unindexed file, not MCAP) the bag is read through rosbags."""
     path = Path(path)
     _check_path(path)
+    names = None if wanted is None else set(wanted)
+    if fast:
+        try:
+            listed, chunks = _fast_raw(path, names)
+        except _FastReadUnsupported:
+            chunks = None
+        if chunks is not None:
+            seen: Counter[str] = Counter()
+            try:
+                for messages in chunks:
+                    for item in messages:
+                        seen[item[0]] += 1
+                        yield item
+            except _FastReadUnsupported as err:     # damage rosbags cannot read either
+                raise _open_error(path, err) from err
+            _check_counts(path, listed, seen)
+            return
+    yield from _rosbags_raw(path, names)
+
+
+def _fast_raw(path: Path, names: set[str] | None
+              ) -> tuple[dict[str, int], Iterator[Iterator[tuple[str, str, int, bytes]]]]:
+    """The counts the index lists per topic, and per chunk (read when its turn comes) its
+    messages in rosbags' order; :class:`_FastReadUnsupported` here, before any message is
+    given, where rosbags' order cannot be given."""
+    info = bag_info(path)
+    topics_ = [t for t in info.topics if names is None or t in names]
+    listed = {t: info.topics[t].count for t in topics_}
+    types = {t: info.topics[t].msgtype for t in topics_}
+    if not all(types.values()):                 # connections of one topic disagree on it
+        raise _FastReadUnsupported('a topic of several types')
+    if not topics_:
+        return listed, iter(())
+    source = _mcap_payloads_many(path, topics_, None, merged=True)
+    first = next(source, None)                  # the plan, the first chunk: may refuse
+
+    def messages(per_topic: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+                 ) -> Iterator[tuple[str, str, int, bytes]]:
+        parts = [(t, v) for t, v in per_topic.items() if v[1].shape[0]]
+        per_topic.clear()
+        if not parts:
+            return
+        raw = parts[0][1][0]
+        owner = np.concatenate([np.full(v[1].shape[0], i) for i, (_, v) in enumerate(parts)])
+        starts = np.concatenate([v[1] for _, v in parts])
+        lengths = np.concatenate([v[2] for _, v in parts])
+        logs = np.concatenate([v[3] for _, v in parts])
+        names_ = [t for t, _ in parts]
+        del parts[:]
+        order = np.lexsort((starts, logs))         # by log time, ties in file order
+        mv = memoryview(raw)
+        for a in range(0, order.shape[0], 1024):    # Python ints for 1024 at a time
+            at = order[a:a + 1024]
+            for i, s_, n_, log in zip(owner[at].tolist(), starts[at].tolist(),
+                                      lengths[at].tolist(), logs[at].tolist()):
+                yield names_[i], types[names_[i]], log, mv[s_:s_ + n_].tobytes()
+
+    def chunks() -> Iterator[Iterator[tuple[str, str, int, bytes]]]:
+        nonlocal first
+        per = first
+        first = None
+        while per is not None:
+            yield messages(per)
+            per = next(source, None)
+
+    return listed, chunks()
+
+
+def _check_counts(path: Path, listed: Mapping[str, int], seen: Mapping[str, int]) -> None:
+    """BagError if a topic gave other than the count its index lists: a damaged chunk
+    whose records no longer tile it reads short, never silently."""
+    short = [f'{seen.get(t, 0)} of the {n} listed on {t}' for t, n in sorted(listed.items())
+             if n and seen.get(t, 0) != n]
+    if short:
+        msg = f'{path}: messages read: {", ".join(short)}: the bag is damaged'
+        raise BagError(msg)
+
+
+def _rosbags_raw(path: Path, names: set[str] | None) -> Iterator[tuple[str, str, int, bytes]]:
+    """:func:`iter_raw` through rosbags' reader."""
     from rosbags.rosbag2 import Reader
 
-    names = None if wanted is None else set(wanted)
     seen: Counter[str] = Counter()
     listed: dict[str, int] = {}
     try:
@@ -564,12 +650,7 @@ def iter_raw(path: str | Path, wanted: Iterable[str] | None = None
                 yield conn.topic, conn.msgtype, int(log_ns), bytes(data)
     except _reader_errors() as err:
         raise _open_error(path, err) from err
-    # a damaged chunk whose records no longer tile it reads short: never silently
-    short = [f'{seen[t]} of the {n} listed on {t}' for t, n in sorted(listed.items())
-             if n and seen[t] != n]
-    if short:
-        msg = f'{path}: messages read: {", ".join(short)}: the bag is damaged'
-        raise BagError(msg)
+    _check_counts(path, listed, seen)
 
 
 @dataclass(frozen=True)
@@ -697,8 +778,9 @@ class JointStream:
     as :func:`read_joint_states` does (it is built on this); :meth:`finish` raises its
     errors for a topic without usable samples.  Payloads are read in bulk
     (:class:`cdr.JointStateParser`); with ``fast`` (default) the MCAP chunks are read
-    directly (:func:`_mcap_payloads`) where their indexes vouch for every message, else
-    through rosbags.  Memory is one block's.
+    directly (:func:`_mcap_payloads`: by their message indexes where those vouch for
+    every message, else by walking the chunk's records, :attr:`walked`), else through
+    rosbags.  Memory is one block's: no chunk is held while its block is out.
     """
 
     def __init__(self, path: Path, info: BagInfo, topic: str, joint: str | None = None, *,
@@ -713,6 +795,9 @@ class JointStream:
         self.malformed: Counter[str] = Counter()
         self.parser = cdr.JointStateParser(self.joint, _joint_fallback(self.joint))
         self.used_fast = False
+        #: file offsets of the chunks whose message indexes could not vouch for every
+        #: message, read by walking their records (:func:`_chunk_split`)
+        self.walked: list[int] = []
 
     @property
     def messages(self) -> int:
@@ -723,6 +808,7 @@ class JointStream:
         return self.stats.samples
 
     def _reset(self) -> None:
+        self.walked = []
         self.stats = JointStats(self.topic, self.joint)
         self.names_seen = set()
         self.malformed = Counter()
@@ -741,23 +827,30 @@ class JointStream:
             self.parser = cdr.JointStateParser(self.joint, _joint_fallback(self.joint),
                                                defer=True)
             try:
-                source = _mcap_payloads(self.path, self.topic)
+                source = _mcap_payloads(self.path, self.topic, walked=self.walked)
                 first = next(source, None)
             except _FastReadUnsupported:
                 source, first = None, None
             if source is not None:
                 self.used_fast = True
-                items = itertools.chain([first], source) if first is not None else iter(())
-                for item in items:
-                    yield self._parse(*item)
+                # no chunk is held here while its block is out (memory is one chunk's)
+                block = self._parse(*first) if first is not None else None
+                first = None
+                while block is not None:
+                    yield block
                     if not self.parser.verify():
                         msg = 'a payload template disagrees with the typestore'
                         raise _FastReadUnsupported(msg)
+                    item = next(source, None)
+                    block = self._parse(*item) if item is not None else None
+                    item = None
                 return
         self.used_fast = False
         self.parser = cdr.JointStateParser(self.joint, _joint_fallback(self.joint))
         for item in _rosbags_payloads(self.path, self.topic):
-            yield self._parse(*item)
+            block = self._parse(*item)
+            item = None
+            yield block
 
     def _parse(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
                logs: np.ndarray) -> JointBlock:
@@ -831,22 +924,32 @@ def _decompress(data: bytes, compression: str, size: int) -> bytes:
     if compression == '':
         return data
     if compression == 'zstd':
-        # the decompressor rosbags brings and scan_mcap uses (one zstd module loaded, not
-        # two: ≈ 0.7 MB of resident code); zstandard only where it is missing
+        # zstandard (the mcap package's) decompresses a frame that states its size into one
+        # buffer of that size; backports.zstd (rosbags') grows its output in blocks and
+        # joins them: twice the chunk at the end (measured: 3.7 MB against 1.95 MB for
+        # 1.85 MB of chunks)
         try:
+            import zstandard
+        except ImportError:  # pragma: no cover - mcap depends on zstandard
             if sys.version_info >= (3, 14):
                 from compression import zstd  # type: ignore[import-not-found]
             else:
                 from backports import zstd  # type: ignore[import-not-found,no-redef]
-        except ImportError:  # pragma: no cover - rosbags depends on backports.zstd
-            import zstandard
-            return bytes(zstandard.ZstdDecompressor().decompress(data, max_output_size=size))
-        d = zstd.ZstdDecompressor()              # bounded: a lying size cannot blow up
-        out = bytes(d.decompress(data, max_length=size))
-        if not d.eof or d.unused_data:
-            msg = f'the data does not decompress to {size} bytes'
+            d = zstd.ZstdDecompressor()          # bounded: a lying size cannot blow up
+            out = bytes(d.decompress(data, max_length=size))
+            if not d.eof or d.unused_data:
+                msg = f'the data does not decompress to {size} bytes'
+                raise ValueError(msg) from None
+            return out
+        # bounded: a frame stating another size than the chunk's is refused before any
+        # allocation (its stated size is what zstandard allocates); one without a size gets
+        # the chunk's; a frame that ends early, or with bytes after it, fails
+        stated = zstandard.frame_content_size(data)
+        if stated not in (-1, size):
+            msg = f'the data states {stated} bytes, not {size}'
             raise ValueError(msg)
-        return out
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size,
+                                                       allow_extra_data=False)
     if compression == 'lz4':
         from lz4.frame import LZ4FrameDecompressor  # type: ignore[import-untyped]
         return bytes(LZ4FrameDecompressor().decompress(data, max_length=size))
@@ -871,16 +974,16 @@ def _storages(reader: Any) -> list[Any]:
 
 
 def _channel_ids(reader: Any, storage: Any, topic: str,
-                 msgtypes: Collection[str] = (JOINT_STATE,)) -> set[int]:
+                 msgtypes: Collection[str] | None = (JOINT_STATE,)) -> set[int]:
     """Channel ids in ``storage`` whose messages rosbags gives for ``topic`` (its own
-    matching); _FastReadUnsupported for a type not in ``msgtypes``."""
+    matching); _FastReadUnsupported for a type not in ``msgtypes`` (None: any)."""
     wanted = [c for c in reader.connections if c.topic == topic]
     ids = set()
     for x in storage.connections:
         for y in wanted:
             if (y.topic == x.topic and y.msgtype == x.msgtype and y.ext == x.ext
                     and (not x.digest or not y.digest or y.digest == x.digest)):
-                if x.msgtype not in msgtypes:
+                if msgtypes is not None and x.msgtype not in msgtypes:
                     raise _FastReadUnsupported('type')
                 ids.add(int(x.id))
                 break
@@ -888,10 +991,11 @@ def _channel_ids(reader: Any, storage: Any, topic: str,
 
 
 def _u64(raw: np.ndarray, at: np.ndarray) -> np.ndarray:
-    return cdr.gather(raw, at, 8).copy().view('<u8').reshape(-1)
+    return np.ascontiguousarray(cdr.gather(raw, at, 8)).view('<u8').reshape(-1)
 
 
-def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_STATE,)
+def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_STATE,), *,
+                   walked: list[int] | None = None
                    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """``(chunk, starts, lengths, log_ns)`` of ``topic``'s messages per MCAP chunk, in the
     order the rosbags reader gives them, read from the chunks and their message indexes.
@@ -900,20 +1004,26 @@ def _mcap_payloads(path: Path, topic: str, msgtypes: Collection[str] = (JOINT_ST
     selection) picks the chunks; the message index records after each chunk give the
     records' offsets.  Those are checked to cover the whole chunk (every record indexed is
     a message of its channel; whatever lies between is a record that is not a message, or
-    a message of another topic), so no message of the topic can be missed.  Anything
-    else — overlapping chunks, a chunk without indexes, a bad checksum — raises
+    a message of another topic), so no message of the topic can be missed; where they
+    cannot vouch for that, the chunk's records are walked as rosbags walks them (its
+    offset appended to ``walked``).  Anything else — overlapping chunks, an unindexed
+    file, a bad checksum, records that rosbags cannot read either — raises
     :class:`_FastReadUnsupported` (before or while reading; no payload is given twice).
     """
-    for per_topic in _mcap_payloads_many(path, [topic], msgtypes):
-        yield per_topic[topic]
+    for per_topic in _mcap_payloads_many(path, [topic], msgtypes, walked=walked):
+        yield per_topic.pop(topic)            # this frame keeps no chunk while suspended
 
 
-def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[str]
+def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[str] | None,
+                        *, walked: list[int] | None = None, merged: bool = False
                         ) -> Iterator[dict[str, tuple[np.ndarray, np.ndarray, np.ndarray,
                                                       np.ndarray]]]:
     """:func:`_mcap_payloads` of several topics in one pass: per chunk (each read and
     checked once) the payloads of every topic the chunk holds, each topic's chunks in the
-    order :func:`_mcap_payloads` gives them."""
+    order :func:`_mcap_payloads` gives them.  ``msgtypes`` None: of any type.  ``merged``:
+    the chunks of all the topics together must not overlap in time either (so that one
+    chunk after the other is rosbags' order of all their messages, :func:`iter_raw`).
+    ``walked``: see :func:`_chunk_split`."""
     from rosbags.rosbag2 import Reader
 
     try:
@@ -933,24 +1043,19 @@ def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[s
                 if not storage.chunks:
                     raise _FastReadUnsupported('unindexed mcap')
                 chunks = [c for c in storage.chunks if any(c.channel_count.get(i, 0) for i in ids)]
-                chunks.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
-                for a, b in zip(chunks, chunks[1:]):
-                    if not (a.message_end_time < b.message_start_time or (
-                            a.message_end_time == b.message_start_time
-                            and a.chunk_start_offset < b.chunk_start_offset)):
-                        raise _FastReadUnsupported('overlapping chunks')
+                _check_sequential(chunks)
                 groups[topic] = (ids, {c.chunk_start_offset for c in chunks})
                 order.update((c.chunk_start_offset, c) for c in chunks)
             if groups:
-                union = sorted(order.values(),
-                               key=lambda c: (c.message_start_time, c.chunk_start_offset))
+                union = _check_sequential(list(order.values())) if merged else sorted(
+                    order.values(), key=lambda c: (c.message_start_time, c.chunk_start_offset))
                 plan.append((Path(storage.path), groups, union))
         for file, groups, union in plan:
             with open(file, 'rb') as f:
                 for chunk in union:
                     here = {t: ids for t, (ids, offsets) in groups.items()
                             if chunk.chunk_start_offset in offsets}
-                    yield _chunk_split(f, chunk, here)
+                    yield _chunk_split(f, chunk, here, walked)
     except _FastReadUnsupported:
         raise
     except _reader_errors() as err:               # zlib.error among them
@@ -960,22 +1065,148 @@ def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[s
             reader_cm.__exit__(None, None, None)
 
 
-def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]]
+def _check_sequential(chunks: list[Any]) -> list[Any]:
+    """``chunks`` in rosbags' order (message start time, then file offset);
+    :class:`_FastReadUnsupported` if any two overlap in time (rosbags then merges their
+    messages)."""
+    chunks = sorted(chunks, key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    for a, b in zip(chunks, chunks[1:]):
+        if not (a.message_end_time < b.message_start_time or (
+                a.message_end_time == b.message_start_time
+                and a.chunk_start_offset < b.chunk_start_offset)):
+            raise _FastReadUnsupported('overlapping chunks')
+    return chunks
+
+
+class _IndexUnusable(Exception):  # noqa: N818 - a signal, not an error
+    """A chunk's message indexes cannot vouch for every message it holds."""
+
+
+def _indexed_records(f: Any, chunk: Any, plain: bytes, raw: np.ndarray, usize: int,
+                     ids: set[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(offset, channel id, record length)`` of the message records the chunk's message
+    indexes list, in file order, checked to leave out no message of the channels ``ids``
+    (every record indexed is a message of its channel, and whatever lies between is a
+    record that is not a message, or a message of another channel); :class:`_IndexUnusable`
+    where they cannot vouch for that.  Each index record is read from the file in turn,
+    and offsets are int32 (a chunk holds at most :data:`MAX_CHUNK_BYTES`): ≈ 30 bytes per
+    record at the peak."""
+    base = chunk.chunk_start_offset + chunk.chunk_length
+    region_end = base + chunk.message_index_length
+    offs: list[np.ndarray] = []
+    owners: list[np.ndarray] = []
+    for cid, at in chunk.message_index_offsets.items():
+        if at < base or at + 15 > region_end:
+            raise _IndexUnusable('message index outside its region')
+        f.seek(at)
+        head = f.read(15)
+        if len(head) != 15:
+            raise _IndexUnusable('message index outside its region')
+        rop, rlen, rcid, nbytes = struct.unpack('<BQHI', head)
+        if rop != 0x07 or rcid != cid or nbytes % 16 or 15 + nbytes > 9 + rlen or \
+                at + 15 + nbytes > region_end:
+            raise _IndexUnusable('bad message index')
+        body = f.read(nbytes)
+        if len(body) != nbytes:
+            raise _IndexUnusable('bad message index')
+        if not nbytes:
+            continue
+        o64 = np.frombuffer(body, dtype='<u8')[1::2]          # (log time, offset) pairs
+        if int(o64.max()) + cdr.MESSAGE_HEADER > usize:
+            raise _IndexUnusable('message index offsets')
+        o = o64.astype(np.int32)
+        del o64, body
+        o.sort()
+        # per channel the records are usually evenly spaced: strided views, no gathering
+        if not np.all(raw[o] == cdr.OP_MESSAGE):
+            raise _IndexUnusable('indexed record is not a message')
+        if np.any(cdr.gather(raw, o + 9, 2).copy().view('<u2').reshape(-1) != cid):
+            raise _IndexUnusable('indexed message of another channel')
+        offs.append(o)
+        owners.append(np.full(o.size, cid, dtype=np.uint16))
+    if not offs:
+        raise _IndexUnusable('no message index')
+    off = np.concatenate(offs)
+    del offs
+    order = np.argsort(off, kind='stable')
+    off = off[order]
+    owner = np.concatenate(owners)[order]
+    del owners, order
+    if np.any(off[1:] == off[:-1]):
+        raise _IndexUnusable('message index offsets')
+    rlen64 = _u64(raw, off + 1)
+    if np.any(rlen64 < 22) or np.any(rlen64 > usize):
+        raise _IndexUnusable('message index offsets')
+    rlen = rlen64.astype(np.int32)
+    del rlen64
+    ends = off + 9 + rlen                     # < 2 × MAX_CHUNK_BYTES: fits int32
+    if ends[-1] > usize or np.any(ends[:-1] > off[1:]):
+        raise _IndexUnusable('overlapping records')
+    gaps = [(0, int(off[0]))] + [(int(ends[i]), int(off[i + 1]))
+                                 for i in np.flatnonzero(ends[:-1] != off[1:]).tolist()]
+    gaps.append((int(ends[-1]), usize))
+    del ends
+    for a, b in gaps:                         # what the indexes leave out: no message of ours
+        while a < b:
+            if a + 9 > b:
+                raise _IndexUnusable('bad record')
+            rop, rl = struct.unpack_from('<BQ', plain, a)
+            if rop == cdr.OP_MESSAGE and (rl < 2 or struct.unpack_from('<H', plain, a + 9)[0] in ids):
+                raise _IndexUnusable('message missing from the index')
+            a += 9 + rl
+        if a != b:
+            raise _IndexUnusable('records do not tile the chunk')
+    return off, owner, rlen
+
+
+def _walked_records(plain: bytes, usize: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(offset, channel id, record length)`` of every message record of a decompressed
+    chunk, found by walking its records from the start as rosbags' reader does (its
+    ``msgsrc``): the same messages, and :class:`_FastReadUnsupported` exactly where it
+    fails (a length cut short, a message record overrunning the chunk or shorter than its
+    22-byte head); a record of another kind overrunning the end ends the walk, as there."""
+    from array import array
+
+    offs, owners, lens = array('q'), array('q'), array('q')   # no Python object per record
+    unpack = struct.unpack_from
+    a = 0
+    while a < usize:
+        if a + 9 > usize:
+            raise _FastReadUnsupported(f'truncated record at offset {a} of the chunk')
+        op, rl = unpack('<BQ', plain, a)
+        if op == cdr.OP_MESSAGE:
+            if a + 9 + rl > usize or rl < 22:
+                raise _FastReadUnsupported(f'bad message record at offset {a} of the chunk')
+            offs.append(a)
+            owners.append(unpack('<H', plain, a + 9)[0])
+            lens.append(rl)
+        a += 9 + rl
+    return (np.frombuffer(offs, dtype=np.int64), np.frombuffer(owners, dtype=np.int64),
+            np.frombuffer(lens, dtype=np.int64))
+
+
+def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]],
+                 walked: list[int] | None = None
                  ) -> dict[Any, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """One chunk read, decompressed and checked once; per group (a topic's channel ids)
-    its messages, as :func:`_mcap_payloads` gives them."""
+    its messages, as :func:`_mcap_payloads` gives them.  Where the chunk's message indexes
+    cannot vouch for every message (damaged, incomplete), its records are walked instead,
+    as rosbags reads every chunk (:func:`_walked_records`), and its offset is appended to
+    ``walked``."""
     ids = set().union(*groups.values())
     f.seek(chunk.chunk_start_offset)
     head = f.read(9 + 28)
     if len(head) != 37:
         raise _FastReadUnsupported('truncated chunk')
-    op, _length, start, end, usize, crc = struct.unpack('<BQQQQI', head)
+    op, _length, _start, _end, usize, crc = struct.unpack('<BQQQQI', head)
     (clen,) = struct.unpack('<I', f.read(4))
     compression = f.read(clen).decode('utf-8', 'replace')
     (csize,) = struct.unpack('<Q', f.read(8))
     if (op != 0x06 or compression != chunk.compression or csize != chunk.compressed_size
             or usize != chunk.uncompressed_size):
         raise _FastReadUnsupported('chunk record disagrees with its index')
+    if usize > MAX_CHUNK_BYTES:                  # (offsets within it are int32)
+        raise _FastReadUnsupported(f'a chunk of {usize} bytes')
     data = f.read(csize)
     if len(data) != csize:
         raise _FastReadUnsupported('truncated chunk')
@@ -987,61 +1218,15 @@ def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]]
         raise _FastReadUnsupported(str(err)) from err
     if len(plain) != usize or (crc and zlib.crc32(plain) != crc):
         raise _FastReadUnsupported('chunk size or checksum')
+    del data                                  # the compressed bytes: no longer needed
     raw = cdr.as_uint8(plain)
-    # the message index records of every channel in this chunk
-    f.seek(chunk.chunk_start_offset + chunk.chunk_length)
-    region = f.read(chunk.message_index_length)
-    base = chunk.chunk_start_offset + chunk.chunk_length
-    offs: list[np.ndarray] = []
-    owners: list[np.ndarray] = []
-    lens: list[np.ndarray] = []
-    for cid, at in chunk.message_index_offsets.items():
-        p = at - base
-        if p < 0 or p + 15 > len(region):
-            raise _FastReadUnsupported('message index outside its region')
-        rop, rlen, rcid, nbytes = struct.unpack_from('<BQHI', region, p)
-        if rop != 0x07 or rcid != cid or nbytes % 16 or 15 + nbytes > 9 + rlen or \
-                p + 15 + nbytes > len(region):
-            raise _FastReadUnsupported('bad message index')
-        pairs = np.frombuffer(region, dtype='<u8', count=nbytes // 8, offset=p + 15).reshape(-1, 2)
-        o = np.sort(pairs[:, 1].astype(np.int64))
-        if o.size == 0:
-            continue
-        if o[0] < 0 or o[-1] + cdr.MESSAGE_HEADER > usize:
-            raise _FastReadUnsupported('message index offsets')
-        # per channel the records are usually evenly spaced: strided views, no gathering
-        if not np.all(raw[o] == cdr.OP_MESSAGE):
-            raise _FastReadUnsupported('indexed record is not a message')
-        if np.any(cdr.gather(raw, o + 9, 2).copy().view('<u2').reshape(-1) != cid):
-            raise _FastReadUnsupported('indexed message of another channel')
-        offs.append(o)
-        owners.append(np.full(o.size, cid, dtype=np.int64))
-        lens.append(_u64(raw, o + 1).astype(np.int64))
-    if not offs:
-        raise _FastReadUnsupported('no message index')
-    off = np.concatenate(offs)
-    owner = np.concatenate(owners)
-    rlen = np.concatenate(lens)
-    order = np.argsort(off, kind='stable')
-    off, owner, rlen = off[order], owner[order], rlen[order]
-    if np.any(off[1:] == off[:-1]) or np.any(rlen < 22):
-        raise _FastReadUnsupported('message index offsets')
-    ends = off + 9 + rlen
-    if ends[-1] > usize or np.any(ends[:-1] > off[1:]):
-        raise _FastReadUnsupported('overlapping records')
-    gaps = [(0, int(off[0]))] + [(int(ends[i]), int(off[i + 1]))
-                                 for i in np.flatnonzero(ends[:-1] != off[1:]).tolist()]
-    gaps.append((int(ends[-1]), usize))
-    for a, b in gaps:                         # what the indexes leave out: no message of ours
-        while a < b:
-            if a + 9 > b:
-                raise _FastReadUnsupported('bad record')
-            rop, rl = struct.unpack_from('<BQ', plain, a)
-            if rop == cdr.OP_MESSAGE and (rl < 2 or struct.unpack_from('<H', plain, a + 9)[0] in ids):
-                raise _FastReadUnsupported('message missing from the index')
-            a += 9 + rl
-        if a != b:
-            raise _FastReadUnsupported('records do not tile the chunk')
+    try:
+        off, owner, rlen = _indexed_records(f, chunk, plain, raw, usize, ids)
+    except _IndexUnusable:
+        # rosbags walks the chunk's records whatever its index says: so does this
+        off, owner, rlen = _walked_records(plain, usize)
+        if walked is not None:
+            walked.append(int(chunk.chunk_start_offset))
     out = {}
     for key, group in groups.items():
         mine = np.zeros(owner.shape, dtype=bool)  # np.isin, without its np.unique (numpy.ma)
@@ -1049,11 +1234,13 @@ def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]]
             mine |= owner == cid
         g_off, g_len = off[mine], rlen[mine]
         logs = _u64(raw, g_off + 15).astype(np.int64) if g_off.size else np.zeros(0, dtype=np.int64)
-        keep = (logs >= start) & (logs <= end)    # as rosbags: [message_start_time, end + 1)
+        # as rosbags: [message_start_time, message_end_time + 1) of the chunk's index entry
+        keep = (logs >= chunk.message_start_time) & (logs <= chunk.message_end_time)
         g_off, g_len, logs = g_off[keep], g_len[keep], logs[keep]
         order = np.argsort(logs, kind='stable')   # by log time, ties in file order
         g_off, g_len, logs = g_off[order], g_len[order], logs[order]
-        out[key] = (raw, g_off + cdr.MESSAGE_HEADER, g_len - 22, logs)
+        out[key] = (raw, g_off.astype(np.int64) + cdr.MESSAGE_HEADER,
+                    g_len.astype(np.int64) - 22, logs)
     return out
 
 
@@ -1648,6 +1835,8 @@ def _fast_decode(path: Path, info: BagInfo, wanted: Mapping[str, str]) -> dict[s
                 if reducers[topic].reduce(buf, starts, lengths, log_ns, rows[topic]):
                     return None
                 seen[topic] += int(starts.shape[0])
+            # no chunk held while the next is read (memory is one chunk's)
+            per_topic = buf = starts = lengths = log_ns = None  # type: ignore[assignment]
     except _FastReadUnsupported:
         return None
     if any(seen[t] != info.topics[t].count for t in wanted):
@@ -1808,6 +1997,16 @@ def estimator_namespaces(info: BagInfo) -> list[str]:
     return sorted(out)
 
 
+def _last_index_of(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """For each of ``wanted``, the last position of that value in ``keys`` (−1: absent)."""
+    if not keys.size:
+        return np.full(wanted.shape, -1, dtype=np.int64)
+    uniq, first_rev = np.unique(keys[::-1], return_index=True)
+    last = keys.size - 1 - first_rev
+    at = np.minimum(np.searchsorted(uniq, wanted), uniq.size - 1)
+    return np.where(uniq[at] == wanted, last[at], -1).astype(np.int64)
+
+
 def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, EstimateSeries]:
     """Every estimator's topics in an estimate bag (or a recorded live run).
 
@@ -1851,12 +2050,15 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
         if inn.count:
             nu = np.full(N, math.nan)
             S = np.full(N, math.nan)
-            pos = {st: k for k, st in enumerate(stamps.tolist())}
             _, inn_stamps, inn_rows = inn.table(2, at_least=True)  # ν, S: the first two
-            for st, (a_nu, a_s) in zip(inn_stamps.tolist(), inn_rows.tolist()):
-                k = pos.get(st)
-                if k is not None:
-                    nu[k], S[k] = a_nu, a_s
+            # each innovation to the (last) state of its stamp, the last innovation of a
+            # state winning: vectorised, no per-message Python objects
+            k = _last_index_of(stamps, inn_stamps)
+            hit = np.flatnonzero(k >= 0)
+            rows_k = k[hit]
+            last = rows_k.size - 1 - np.unique(rows_k[::-1], return_index=True)[1]
+            nu[rows_k[last]] = inn_rows[hit[last], 0]
+            S[rows_k[last]] = inn_rows[hit[last], 1]
         probs = _placed_rows(get(topics.EST_ZONE_PROBABILITIES), 3, ref_log, N)
         order = np.argsort(stamps, kind='stable')
         parent = ns[:-len(topics.EST_SMOOTHED) - 1] if ns.endswith('/' + topics.EST_SMOOTHED) else None
@@ -1960,14 +2162,18 @@ class BagWriter:
         self._writer.write(self._conns[topic], int(log_ns), data)
         self.counts[topic] += 1
 
-    def write_chunk(self, data: bytes, index: Mapping[str, tuple[np.ndarray, np.ndarray]]
-                    ) -> None:
-        """A whole MCAP chunk of message records (``bulk`` writers only): ``index`` gives per
-        topic the records' log times and offsets in ``data``."""
+    def write_chunk(self, data: bytes | Sequence[Any],
+                    index: Mapping[str, tuple[np.ndarray, np.ndarray]], *,
+                    more: bool = False) -> None:
+        """MCAP message records in bulk (``bulk`` writers only): ``data`` bytes or buffers
+        one after the other, ``index`` per topic the records' log times and offsets in
+        ``data``; ``more``: the chunk stays open for the next call's records
+        (:meth:`_BulkMcap.write_chunk`), else this ends it."""
         assert self._writer is not None and self.bulk, 'BagWriter not open in bulk mode'
         for topic, (logs, _) in index.items():
             self.counts[topic] += int(logs.size)
-        self._writer.write_chunk(data, {self._conns[t].id: v for t, v in index.items()})
+        self._writer.write_chunk(data, {self._conns[t].id: v for t, v in index.items()},
+                                 more=more)
 
     def close(self) -> Path:
         """Finish the bag and move it into place; returns its path."""
@@ -2016,16 +2222,62 @@ ZSTD_LEVEL = 1
 
 
 def _zstd_compressor(level: int) -> Callable[[bytes], bytes]:
+    """One-shot zstd compression (the frame states its size)."""
     try:
         import zstandard
-    except ImportError:  # pragma: no cover - rosbags brings backports.zstd
+    except ImportError:  # pragma: no cover - mcap depends on zstandard
         if sys.version_info >= (3, 14):
             from compression import zstd  # type: ignore[import-not-found]
         else:
             from backports import zstd  # type: ignore[import-not-found,no-redef]
         return lambda data: bytes(zstd.compress(data, level=level))
+    return zstandard.ZstdCompressor(level=level).compress
+
+
+def _zstd_stream(level: int) -> Callable[[], Any]:
+    """A maker of streaming zstd compressors (``compress(piece)``, ``flush()``): one
+    frame per chunk, its pieces compressed as they come (never joined)."""
+    try:
+        import zstandard
+    except ImportError:  # pragma: no cover - mcap depends on zstandard
+        if sys.version_info >= (3, 14):
+            from compression import zstd  # type: ignore[import-not-found]
+        else:
+            from backports import zstd  # type: ignore[import-not-found,no-redef]
+        return lambda: zstd.ZstdCompressor(level=level)
     c = zstandard.ZstdCompressor(level=level)
-    return c.compress
+    return c.compressobj
+
+
+def _with_content_size(packed: list[bytes], size: int) -> list[bytes]:
+    """A streamed zstd frame (``packed``, in pieces) with its content size written into
+    its header, as a frame compressed in one go states it (RFC 8878 §3.1.1.1: the
+    Frame_Content_Size field, 8 bytes, after the window descriptor): a reader then
+    decompresses it into one buffer of that size, where a frame without it costs the
+    reader a window buffer as large again (measured with zstandard: 2.06 MB against
+    1.15 MB for a 1 MiB chunk).  The compressed blocks are unchanged."""
+    head = b''
+    while packed and len(head) < 18:
+        head += packed.pop(0)
+    if len(head) < 6 or head[:4] != b'\x28\xb5\x2f\xfd':
+        msg = 'internal error: not a zstd frame'
+        raise AssertionError(msg)
+    fhd = head[4]
+    if fhd >> 6 or fhd & 0x20:                  # it states a size already (or one segment)
+        return [head, *packed]
+    end = 6 + (0, 1, 2, 4)[fhd & 3]             # magic, descriptor, window, dictionary id
+    return [head[:4] + bytes([fhd | 0xC0]) + head[5:end] + struct.pack('<Q', size)
+            + head[end:], *packed]
+
+
+class _Plain:
+    """The compressor of uncompressed chunks."""
+
+    def compress(self, piece: Any) -> bytes:
+        return bytes(piece)
+
+    def flush(self) -> bytes:
+        return b''
 
 
 def _rec(op: int, body: bytes) -> bytes:
@@ -2059,8 +2311,10 @@ class _BulkMcap:
         self.bio.write(b'\x89MCAP0\r\n')
         self.bio.write(_rec(0x01, _str('ros2') + _str(f'rosbags-{version("rosbags")}')))
         self.compression = 'zstd' if compression == CompressionMode.STORAGE else ''
+        self._compressobj: Callable[[], Any] = (
+            _zstd_stream(ZSTD_LEVEL) if self.compression else _Plain)
         self._compress: Callable[[bytes], bytes] = (
-            _zstd_compressor(ZSTD_LEVEL) if self.compression else (lambda b: b))
+            _zstd_compressor(ZSTD_LEVEL) if self.compression else bytes)
         self.schemas: list[tuple[int, str, bytes]] = []     # (id, name, record)
         self.channels: list[tuple[int, bytes]] = []        # (id, record)
         self.chunk_indexes: list[bytes] = []
@@ -2071,6 +2325,14 @@ class _BulkMcap:
         self._pending_size = 0
         self._pool: Any = None
         self._futures: deque[Any] = deque()
+        # the open chunk: the main thread's account of it (index, times, size) …
+        self._open_index: dict[int, list[np.ndarray]] = {}
+        self._open_start = 2 ** 63 - 1
+        self._open_end = 0
+        self._open_size = 0
+        # … and the worker's (its compressor, the compressed bytes so far)
+        self._stream: Any = None
+        self._packed: list[bytes] = []
 
     # the storage protocol ---------------------------------------------------------------
     def add_msgtype(self, connection: Connection) -> None:
@@ -2117,43 +2379,92 @@ class _BulkMcap:
                          {cid: (np.array(lg, dtype=np.int64), np.array(of, dtype=np.int64))
                           for cid, (lg, of) in index.items()})
 
-    def write_chunk(self, data: bytes, index: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None:
-        """A chunk of message records; ``index``: channel → (log times, record offsets)."""
-        if not data:
-            return
-        start, end = self.start, self.end
-        c_start, c_end = 2 ** 63 - 1, 0
-        entries = []
+    def write_chunk(self, data: bytes | Sequence[Any],
+                    index: Mapping[int, tuple[np.ndarray, np.ndarray]], *,
+                    more: bool = False) -> None:
+        """Message records into the open chunk (one is opened if none is); ``data``: bytes,
+        or buffers that follow one another (compressed one by one, never joined);
+        ``index``: channel → (log times, offsets of its records in ``data``); ``more``:
+        the chunk stays open for the next call's records, else it is finished."""
+        whole = not more and not self._open_size and isinstance(data, (bytes, bytearray))
+        pieces = [data] if isinstance(data, (bytes, bytearray, memoryview)) else list(data)
+        size = sum(memoryview(p).nbytes for p in pieces)
+        base = self._open_size
         for cid in sorted(index):
             logs, offs = index[cid]
             if not logs.size:
                 continue
-            c_start = min(c_start, int(logs.min()))
-            c_end = max(c_end, int(logs.max()))
+            self._open_start = min(self._open_start, int(logs.min()))
+            self._open_end = max(self._open_end, int(logs.max()))
             self.channel_stats[cid] += int(logs.size)
             pairs = np.empty((logs.size, 2), dtype='<u8')
             pairs[:, 0] = logs
-            pairs[:, 1] = offs
-            entries.append((cid, pairs.tobytes()))
-        self.start, self.end = min(start, c_start), max(end, c_end)
+            pairs[:, 1] = offs + base
+            self._open_index.setdefault(cid, []).append(pairs)
+        self._open_size += size
+        if whole and size:           # a chunk in one piece: compressed in one call
+            self._end_chunk(data)
+            return
+        if size:
+            self._submit(self._feed, pieces)
+        if not more:
+            self._end_chunk()
+
+    def _end_chunk(self, whole: bytes | None = None) -> None:
+        """Finish the open chunk: its record and message indexes written by the worker
+        (``whole``: all its records, compressed there in one call)."""
+        if not self._open_size:
+            return
+        entries = [(cid, b''.join(p.tobytes() for p in parts))
+                   for cid, parts in sorted(self._open_index.items())]
+        start, end, usize = self._open_start, self._open_end, self._open_size
+        self.start, self.end = min(self.start, start), max(self.end, end)
+        self._open_index, self._open_size = {}, 0
+        self._open_start, self._open_end = 2 ** 63 - 1, 0
+        self._submit(self._emit, entries, start, end, usize, whole)
+
+    def _submit(self, fn: Callable[..., None], *args: Any) -> None:
+        """``fn(*args)`` on the worker thread, in order; at most two waiting (memory)."""
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix='mcap-chunks')
         while len(self._futures) >= 2:
             self._futures.popleft().result()
-        self._futures.append(self._pool.submit(self._emit, data, entries, c_start, c_end))
+        self._futures.append(self._pool.submit(fn, *args))
 
-    def _emit(self, data: bytes, entries: list[tuple[int, bytes]], start: int, end: int) -> None:
-        """Compress and write one chunk with its message indexes (the worker thread)."""
-        packed = self._compress(data)
-        body = (struct.pack('<QQQI', start, end, len(data), 0) + _str(self.compression)
-                + struct.pack('<Q', len(packed)))
+    def _feed(self, pieces: list[Any]) -> None:
+        """Compress records into the open chunk (the worker thread): the pieces of one
+        call joined, so one compression call each (the thread must take the GIL back after
+        every call: measured, a call per piece made the worker the bottleneck)."""
+        if self._stream is None:
+            self._stream = self._compressobj()
+        out = self._stream.compress(pieces[0] if len(pieces) == 1 else b''.join(pieces))
+        if out:
+            self._packed.append(out)
+
+    def _emit(self, entries: list[tuple[int, bytes]], start: int, end: int, usize: int,
+              whole: bytes | None = None) -> None:
+        """Write the open chunk with its message indexes (the worker thread)."""
+        if whole is not None:
+            self._packed = [self._compress(whole)]
+            del whole
+        elif self._stream is not None:
+            self._packed.append(self._stream.flush())
+            self._stream = None
+        packed, self._packed = self._packed, []
+        if self.compression == 'zstd':
+            packed = _with_content_size(packed, usize)
+        csize = sum(len(p) for p in packed)
+        body = (struct.pack('<QQQI', start, end, usize, 0) + _str(self.compression)
+                + struct.pack('<Q', csize))
         bio = self.bio
         chunk_start = bio.tell()
-        bio.write(struct.pack('<BQ', 0x06, len(body) + len(packed)))
+        bio.write(struct.pack('<BQ', 0x06, len(body) + csize))
         bio.write(body)
-        bio.write(packed)
+        for p in packed:
+            bio.write(p)
+        del packed
         chunk_end = bio.tell()
         offsets = []
         for cid, pairs in entries:
@@ -2164,7 +2475,7 @@ class _BulkMcap:
             '<QQQQ', start, end, chunk_start, chunk_end - chunk_start)
             + struct.pack('<I', 10 * len(offsets)) + b''.join(offsets)
             + struct.pack('<Q', index_len) + _str(self.compression)
-            + struct.pack('<QQ', len(packed), len(data))))
+            + struct.pack('<QQ', csize, usize)))
 
     def _wait(self) -> None:
         """Until every chunk handed to the worker is written."""
@@ -2181,6 +2492,7 @@ class _BulkMcap:
         """Finish the file as rosbags' McapWriter does (``version`` unused there too)."""
         _ = version
         self._flush_pending()
+        self._end_chunk()
         self._drain()
         bio = self.bio
         metadata_start = bio.tell()
@@ -2232,9 +2544,11 @@ def _bulk_writer_class() -> type:
     class BulkWriter(Writer):  # type: ignore[misc]
         STORAGE_PLUGINS = {StoragePlugin.MCAP: _BulkMcap}  # noqa: RUF012
 
-        def write_chunk(self, data: bytes,
-                        index: Mapping[int, tuple[np.ndarray, np.ndarray]]) -> None:
-            """``index``: connection id → (log times, offsets of its records in ``data``)."""
+        def write_chunk(self, data: bytes | Sequence[Any],
+                        index: Mapping[int, tuple[np.ndarray, np.ndarray]], *,
+                        more: bool = False) -> None:
+            """``index``: connection id → (log times, offsets of its records in ``data``);
+            ``more``: see :meth:`_BulkMcap.write_chunk`."""
             if self.storage is None:
                 from rosbags.rosbag2 import WriterError
 
@@ -2245,21 +2559,29 @@ def _bulk_writer_class() -> type:
                     self.counts[cid] += int(logs.size)
                     self.min_timestamp = min(int(logs.min()), self.min_timestamp)
                     self.max_timestamp = max(int(logs.max()), self.max_timestamp)
-            self.storage.write_chunk(data, index)
+            self.storage.write_chunk(data, index, more=more)
 
     return BulkWriter
 
 
 class _ChunkStream:
-    """Message records into MCAP chunks of about :data:`CHUNK_BYTES`, in order: a block's
+    """Message records into MCAP chunks of about :data:`CHUNK_BYTES`, in order: blocks of
     rows of fixed-size records (:class:`cdr.RecordRows`, one row per sample) with single
-    records between them, or single records alone."""
+    records between them, or single records alone.  A chunk stays open from one block to
+    the next until it is full (or the bag is closed), so chunks keep their size however
+    small the blocks are; each block's rows go to the writer as they are (compressed
+    there, never joined).  With ``lean=False`` each block ends its chunks instead, each
+    joined and compressed in one call (:data:`LEAN_INPUT_BYTES`)."""
 
-    def __init__(self, bag: BagWriter, layout: cdr.RecordRows, topics_: Sequence[str]) -> None:
+    def __init__(self, bag: BagWriter, layout: cdr.RecordRows, topics_: Sequence[str], *,
+                 lean: bool = True) -> None:
         self.bag = bag
         self.layout = layout
         self.columns = list(zip(topics_, layout.offsets))
-        self.per_chunk = max(1, CHUNK_BYTES // layout.width)
+        self.fill = 0                 # bytes in the open chunk
+        #: False: each block ends its chunks, each joined here and compressed in one call
+        #: (faster: one hand-over to the compressing thread per chunk; memory: a chunk more)
+        self.lean = lean
 
     def block(self, rows: np.ndarray, logs: np.ndarray,
               inserts: Sequence[tuple[int, str, int, bytes]]) -> None:
@@ -2272,7 +2594,7 @@ class _ChunkStream:
         a = 0
         i = 0
         while a < m or i < len(recs):
-            b = min(m, a + self.per_chunk)
+            b = min(m, a + max(1, (CHUNK_BYTES - self.fill) // W))   # the rows that fit
             # the inserts before rows a … b−1 (and those after the last row, with it)
             j = i
             while j < len(recs) and (recs[j][0] < b or (b == m and recs[j][0] <= m)):
@@ -2297,6 +2619,7 @@ class _ChunkStream:
                     extra[q - a:] += len(rec)
             if at < b:
                 pieces.append(rows[at:b].reshape(-1))
+                size += (b - at) * W
             if b > a:
                 start = np.arange(b - a, dtype=np.int64) * W + extra
                 lg = logs[a:b]
@@ -2304,8 +2627,16 @@ class _ChunkStream:
                     ls, os_ = index.setdefault(t, ([], []))
                     ls.append(lg)
                     os_.append(start + off)
-            self.bag.write_chunk(b''.join(pieces), {
-                t: (np.concatenate(ls), np.concatenate(os_)) for t, (ls, os_) in index.items()})
+            self.fill += size
+            full = self.fill + W > CHUNK_BYTES            # no other row fits
+            last = b >= m and j >= len(recs)
+            if not self.lean:
+                full = full or last
+            self.bag.write_chunk(pieces if self.lean else b''.join(pieces), {
+                t: (np.concatenate(ls), np.concatenate(os_)) for t, (ls, os_) in index.items()},
+                more=not full)
+            if full:
+                self.fill = 0
             a, i = b, j
             if a >= m and i >= len(recs):
                 break
@@ -2850,6 +3181,40 @@ class _PipelineRunner:
                 proc.join(timeout=5)
 
 
+#: samples per block handed to the pipelines by :func:`estimate_bag` for a bag under
+#: :data:`LEAN_INPUT_BYTES` (an input chunk holds ≈ 3000): the estimates and the rows of
+#: records made of them are a block's, ≈ 1 kB per sample of it
+FEED_ROWS = 512
+
+#: input bags of fewer bytes are estimated lean (blocks of :data:`FEED_ROWS` samples, output
+#: chunks compressed as the blocks come, :class:`_ChunkStream`), so that memory stays under
+#: twice their size; larger ones a whole input chunk per block, each output chunk joined and
+#: compressed in one call: ≈ 1 kB per sample of a chunk more memory (a few MB, small beside
+#: such a bag), 0.4 s less on a 1 h bag (measured: 0.60 s against 1.00 s in-process)
+LEAN_INPUT_BYTES = 16 << 20
+
+
+def _lean(source: Path) -> bool:
+    """Whether :func:`estimate_bag` reads ``source`` (a bag directory or .mcap file) lean."""
+    try:
+        files = [source] if source.is_file() else list(source.glob('*.mcap'))
+        return sum(f.stat().st_size for f in files) < LEAN_INPUT_BYTES
+    except OSError:
+        return True
+
+
+def _sub_blocks(blocks: Iterator[JointBlock], most: int) -> Iterator[JointBlock]:
+    """``blocks`` cut into blocks of at most ``most`` samples, in order."""
+    for blk in blocks:
+        n = len(blk)
+        if n <= most:
+            yield blk
+            continue
+        for a in range(0, n, most):
+            yield JointBlock(*(f[a:a + most] for f in blk))
+        del blk
+
+
 def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: SandwichModel,
                    spaces: dict[str, str], pconf: Mapping[str, PipelineConfig],
                    custom: Mapping[str, str], joint: str | None, overwrite: bool,
@@ -2889,7 +3254,8 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
         return done
 
     try:
-        blocks = stream_in.blocks()
+        lean = _lean(source)
+        blocks = _sub_blocks(stream_in.blocks(), FEED_ROWS) if lean else stream_in.blocks()
         # the first block goes to the pipelines before the output is set up (the message store,
         # the templates): with a pipeline process both go on at once
         first_block = next(blocks, None)
@@ -2900,7 +3266,7 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
             _add_estimate_topics(bag, spaces, bool(diag_every), probabilities=probabilities,
                                  smoothed=spaces if smooth else ())
             layout, row_topics = rows_of.layout(bag)
-            out_chunks = _ChunkStream(bag, layout, row_topics)
+            out_chunks = _ChunkStream(bag, layout, row_topics, lean=lean)
             last_stamp = 0
             last_diag = -1        # the sample after which /diagnostics was last written
             deferred: list[tuple[tuple[int, list[int]], list[Batch]]] = []
@@ -3200,10 +3566,25 @@ def oracle_l2_rms(truth_bag: str | Path, truth: TruthSeries, model: SandwichMode
     if np.any(truth.zone == 0) or not np.all(np.isfinite(truth.v)):
         return None
     est = make_estimator('oracle', model, cfg)
-    res = est.run(js.u, js.velocity * model.velocity_scale, truth=(truth.zone, truth.v))
-    err = res.x[burn_in:] - truth.x[burn_in:]
-    rmse = np.sqrt(np.mean(err ** 2, axis=0))
+    # a block at a time (run() goes on from the state, bit for bit as one run): memory is
+    # a block's estimates and covariances, not the bag's
+    y = js.velocity * model.velocity_scale
+    total = np.zeros(model.n)
+    count = 0
+    for a in range(0, len(js), ORACLE_BLOCK):
+        b = min(len(js), a + ORACLE_BLOCK)
+        res = est.run(js.u[a:b], y[a:b], truth=(truth.zone[a:b], truth.v[a:b],
+                                                truth.v[a - 1] if a else 0.0))
+        lo = max(a, burn_in)
+        if lo < b:
+            total += np.sum((res.x[lo - a:] - truth.x[lo:b]) ** 2, axis=0)
+            count += b - lo
+    rmse = np.sqrt(total / count) if count else np.full(model.n, math.nan)
     return float(np.sqrt(np.mean(rmse[model.n1:] ** 2)))
+
+
+#: samples per block of :func:`oracle_l2_rms`'s run
+ORACLE_BLOCK = 1024
 
 
 def _json_config(text: str | None) -> FilterConfig:

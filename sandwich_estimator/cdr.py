@@ -232,7 +232,15 @@ def gather(buf: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
     if evenly and first + step * (n - 1) + length <= buf.shape[0]:
         return np.lib.stride_tricks.as_strided(buf[first:], shape=(n, length), strides=(step, 1),
                                                writeable=False)
-    return buf[starts[:, None] + np.arange(length)[None, :]]
+    if buf.shape[0] < length:
+        msg = f'gather: {length} bytes from a buffer of {buf.shape[0]}'
+        raise IndexError(msg)
+    # every window of ``length`` bytes as a view, indexed by start: a copy of n × length
+    # bytes, no (n, length) index matrix (8× that)
+    windows = np.lib.stride_tricks.as_strided(buf, shape=(buf.shape[0] - length + 1, length),
+                                              strides=(buf.strides[0], buf.strides[0]),
+                                              writeable=False)
+    return windows[starts]
 
 
 def _ranges(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -208,6 +208,12 @@ def why_not() -> str | None:
     return reason
 
 
+def loaded() -> bool:
+    """Whether :func:`loop` has loaded the C loop in this process (then a call costs no
+    more than the loop itself, however short the sequence)."""
+    return _STATE.get('loop') is not None
+
+
 def loop() -> Callable[..., tuple[float, float]] | None:
     """The C loop with :func:`fast._kernel_loop`'s signature, or None (no compiler, the build
     failed, ``SANDWICH_NO_CC=1``); built on the first call on this machine, then cached."""

@@ -1040,12 +1040,12 @@ C_MIN_SAMPLES = 1000
 def auto_backend(spec: KernelSpec, N: int) -> str:
     """The backend ``auto`` picks for ``N`` samples (every one gives the same numbers, bit
     for bit): numba's loop once numba is loaded; else the C loop for ``C_MIN_SAMPLES`` or
-    more where it can be built; else numba for long sequences (its import, ≈ 1 s, pays off
+    more where it can be built, and for any number once it is loaded; else numba for long sequences (its import, ≈ 1 s, pays off
     only there); else the generated scalar loop."""
     from . import cloop
 
     loaded = _NUMBA.get('loop') is not None
-    if not loaded and N >= C_MIN_SAMPLES and spec.n <= cloop.MAX_STATES \
+    if not loaded and (N >= C_MIN_SAMPLES or cloop.loaded()) and spec.n <= cloop.MAX_STATES \
             and cloop.loop() is not None:
         return 'c'
     if (N >= NUMBA_MIN_SAMPLES or loaded) and have_numba():

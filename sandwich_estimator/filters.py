@@ -388,7 +388,9 @@ class SwitchedKalmanFilter:
         """Step through a whole sequence from the current state.
 
         For ``oracle``, ``truth`` is ``(zone, v)``: the true zone and backlash output per
-        sample; v[k−1] is taken from it with v[−1] = 0.  Unless ``reference``, one kernel
+        sample; v[k−1] is taken from it with v[−1] = 0, from a reset filter; or ``(zone, v,
+        v_before)``, v[−1] = ``v_before``, which goes on from any state (a sequence run a
+        block at a time, each with the last v of the one before).  Unless ``reference``, one kernel
         call of :mod:`sandwich_estimator.fast` does the whole sequence (the same numbers as
         stepping, bit for bit); non-finite inputs take the reference path.
         """
@@ -402,10 +404,11 @@ class SwitchedKalmanFilter:
             if truth is None:
                 msg = 'oracle: needs truth=(zone, v) arrays'
                 raise ConfigError(msg)
-            zones, v_true = (np.asarray(a) for a in truth)
-            v_prev = np.concatenate([[0.0], v_true[:-1]])
-            if self.k > 0:
-                msg = 'oracle: run() starts from a reset filter'
+            zones, v_true = (np.asarray(a) for a in truth[:2])
+            v_before = float(truth[2]) if len(truth) > 2 else 0.0
+            v_prev = np.concatenate([[v_before], v_true[:-1]])
+            if self.k > 0 and len(truth) < 3:
+                msg = 'oracle: run() starts from a reset filter (or give truth=(zone, v, v_before))'
                 raise ConfigError(msg)
         if not self.reference and self._fast_run_ok(u, zones, v_prev):
             return self._fast_run(u, y, zones, v_prev)

@@ -215,6 +215,13 @@ def test_filter_run_equals_reference_and_steps(mode: str, loop: str,
         for k in range(30):
             r = stepper.step(float(u[k]), float(y[k]))
             np.testing.assert_array_equal(r.x, tail.x[k])
+    else:                                   # with the v before the block, the oracle too
+        tail = est.run(u[:30], y[:30], truth=(sim.zone[:30], sim.v[:30], sim.v[-1]))
+        vp = np.concatenate([[sim.v[-1]], sim.v[:29]])
+        for k in range(30):
+            r = stepper.step(float(u[k]), float(y[k]), Truth(int(sim.zone[k]), float(vp[k])))
+            np.testing.assert_array_equal(r.x, tail.x[k])
+            np.testing.assert_array_equal(r.P, tail.P[k])
 
 
 @needs_cc
@@ -245,7 +252,10 @@ def test_auto_takes_the_c_loop_for_long_runs_and_falls_back_without_it(
     loaded = fast._NUMBA.get('loop') is not None
     if HAVE_CC and not loaded:
         assert fast.auto_backend(spec, fast.C_MIN_SAMPLES) == 'c'
-    assert fast.auto_backend(spec, fast.C_MIN_SAMPLES - 1) in ('scalar', 'numba')
+        assert cloop.loaded() and fast.auto_backend(spec, 10) == 'c'   # loaded: short runs too
+    with monkeypatch.context() as mp:                                  # not yet loaded
+        mp.setattr(cloop, 'loaded', lambda: False)
+        assert fast.auto_backend(spec, fast.C_MIN_SAMPLES - 1) in ('scalar', 'numba')
     monkeypatch.setenv('SANDWICH_NO_CC', '1')
     assert cloop.loop() is None and cloop.why_not() == 'SANDWICH_NO_CC is set'
     assert fast.auto_backend(spec, fast.C_MIN_SAMPLES) != 'c'

@@ -35,7 +35,7 @@ def reference_read(path: Path, joint: str = 'x_axis', topic: str = '/joint_state
                    ) -> tuple[list[tuple[int, float, float, int]], Counter[str], int]:
     """The reading as it was: every message through the typestore and joint_sample."""
     rows, bad, total = [], Counter(), 0
-    for _, msgtype, log, data in bags.iter_raw(path, [topic]):
+    for _, msgtype, log, data in bags.iter_raw(path, [topic], fast=False):
         total += 1
         try:
             msg = bags.deserialize(data, msgtype)
@@ -70,7 +70,7 @@ def all_messages(path: Path) -> list[tuple[str, int, bytes]]:
     """(topic, log time, payload) in order, by rosbags; the mcap reader must agree."""
     from mcap.reader import make_reader
 
-    ros = [(t, log, data) for t, _, log, data in bags.iter_raw(path)]
+    ros = [(t, log, data) for t, _, log, data in bags.iter_raw(path, fast=False)]
     files = sorted(path.glob('*.mcap'))
     assert len(files) == 1
     with open(files[0], 'rb') as f:
@@ -258,6 +258,10 @@ def test_read_joint_states_reads_a_dirty_bag_as_the_reference(tmp_path: Path) ->
     logs[300] = logs[299]                             # equal log times: file order
     js = assert_reads_like_reference(_bag(tmp_path / 'dirty', msgs, logs))
     assert js.malformed['malformed'] > 0 and len(js) > 0
+    # every topic, merged in rosbags' order (ties in file order), and one topic alone
+    for wanted in (None, ['/truth/zone']):
+        fast = list(bags.iter_raw(tmp_path / 'dirty', wanted))
+        assert fast == list(bags.iter_raw(tmp_path / 'dirty', wanted, fast=False)) and fast
     stream = bags.JointStream(tmp_path / 'dirty', bags.bag_info(tmp_path / 'dirty'),
                               '/joint_states')
     assert sum(len(b) for b in stream.blocks()) == len(js) and stream.used_fast
@@ -311,6 +315,7 @@ def test_mcap_files_of_other_writers_read_as_the_reference(tmp_path: Path, kind:
             bags.read_joint_states(path)
         return
     assert_reads_like_reference(path)
+    assert list(bags.iter_raw(path)) == list(bags.iter_raw(path, fast=False))
     stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
     try:
         list(stream.blocks())
@@ -320,55 +325,90 @@ def test_mcap_files_of_other_writers_read_as_the_reference(tmp_path: Path, kind:
     assert used == (kind in ('zstd', 'lz4', 'none', 'small_chunks')), kind
 
 
-def test_the_fast_reader_declines_a_chunk_with_an_unindexed_message(tmp_path: Path) -> None:
-    """A message index that leaves a message out: rosbags reads the message, so must we."""
-    path = _bag(tmp_path / 'b', [_js(BASE + k * T_NS, velocity=[0.01 * k]) for k in range(50)])
-    mcap = next(path.glob('*.mcap'))
-    data = bytearray(mcap.read_bytes())
+def _drop_last_index_entry(mcap: Path, chunk: int, topic: str = '/joint_states') -> int:
+    """Damage the message index of ``chunk`` (its position in the summary) so that it
+    leaves the topic's last message out; the chunk's file offset."""
     from mcap.reader import make_reader
+
+    data = bytearray(mcap.read_bytes())
     with open(mcap, 'rb') as f:
         summary = make_reader(f).get_summary()
-    ci = summary.chunk_indexes[0]
-    cid = next(c.id for c in summary.channels.values() if c.topic == '/joint_states')
+    ci = summary.chunk_indexes[chunk]
+    cid = next(c.id for c in summary.channels.values() if c.topic == topic)
     at = ci.message_index_offsets[cid]
     (nbytes,) = struct.unpack_from('<I', data, at + 11)
     # drop the last entry: shift the length, keep the record size (the entry stays as padding)
     struct.pack_into('<I', data, at + 11, nbytes - 16)
-    struct.pack_into('<Q', data, at + 1, struct.unpack_from('<Q', data, at + 1)[0])
     mcap.write_bytes(bytes(data))
-    with pytest.raises(bags._FastReadUnsupported, match='missing from the index'):
-        list(bags._mcap_payloads(path, '/joint_states'))
-    stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
-    assert sum(len(b) for b in stream.blocks()) == 50 and not stream.used_fast
+    return int(ci.chunk_start_offset)
+
+
+def test_a_chunk_whose_index_leaves_a_message_out_is_read_by_walking_its_records(
+        tmp_path: Path) -> None:
+    """rosbags walks a chunk's records whatever its index says, so it reads the message
+    the index leaves out: so must we, and we walk that chunk's records too."""
+    path = _bag(tmp_path / 'b', [_js(BASE + k * T_NS, velocity=[0.01 * k]) for k in range(50)])
+    mcap = next(path.glob('*.mcap'))
+    offset = _drop_last_index_entry(mcap, 0)
+    info = bags.bag_info(path)
+    from rosbags.rosbag2 import Reader
+    with Reader(path) as reader, open(mcap, 'rb') as f:
+        [storage] = bags._storages(reader)
+        [chunk] = storage.chunks
+        at = chunk.chunk_start_offset + 9 + 40 + len(chunk.compression)
+        plain = bags._decompress(mcap.read_bytes()[at:at + chunk.compressed_size],
+                                 chunk.compression, chunk.uncompressed_size)
+        with pytest.raises(bags._IndexUnusable, match='missing from the index'):
+            bags._indexed_records(f, chunk, plain, cdr.as_uint8(plain), chunk.uncompressed_size,
+                                  bags._channel_ids(reader, storage, '/joint_states'))
+    walked: list[int] = []
+    assert sum(len(s) for _, s, _, _ in bags._mcap_payloads(path, '/joint_states',
+                                                            walked=walked)) == 50
+    assert walked == [offset]
+    stream = bags.JointStream(path, info, '/joint_states')
+    assert sum(len(b) for b in stream.blocks()) == 50 and stream.used_fast
+    assert stream.walked == [offset]
     assert_reads_like_reference(path)
+    assert list(bags.iter_raw(path)) == list(bags.iter_raw(path, fast=False))
+
+
+def test_a_damaged_index_half_way_through_is_walked_and_estimated_as_the_reference(
+        tmp_path: Path) -> None:
+    N = 3000
+    mcap = _mcap_file(tmp_path / 'b.mcap', [
+        _js(BASE + k * T_NS, velocity=[1e-4 * k], effort=[0.01 * k]) for k in range(N)],
+        [BASE + k * T_NS for k in range(N)], chunk_size=60_000)
+    offset = _drop_last_index_entry(mcap, 2)
+    stream = bags.JointStream(mcap, bags.bag_info(mcap), '/joint_states')
+    assert sum(len(b) for b in stream.blocks()) == N
+    assert stream.used_fast and stream.walked == [offset]
+    assert len(assert_reads_like_reference(mcap)) == N
+    _estimate_both(mcap, tmp_path, 'walked', filters=['mkf'])
 
 
 def test_a_refusal_half_way_through_reads_and_estimates_the_bag_again_through_rosbags(
-        tmp_path: Path) -> None:
+        tmp_path: Path, monkeypatch: Any) -> None:
+    """The fast reader gives up after two chunks (a payload template the typestore reads
+    otherwise, here made so): the reading starts again through rosbags, with the same
+    samples and estimates as the reference."""
     N = 3000
-    path = mcap = _mcap_file(tmp_path / 'b.mcap', [
+    mcap = _mcap_file(tmp_path / 'b.mcap', [
         _js(BASE + k * T_NS, velocity=[1e-4 * k], effort=[0.01 * k]) for k in range(N)],
         [BASE + k * T_NS for k in range(N)], chunk_size=60_000)
-    data = bytearray(mcap.read_bytes())
-    from mcap.reader import make_reader
-    with open(mcap, 'rb') as f:
-        summary = make_reader(f).get_summary()
-    assert len(summary.chunk_indexes) > 3
-    cid = next(c.id for c in summary.channels.values() if c.topic == '/joint_states')
-    at = summary.chunk_indexes[2].message_index_offsets[cid]
-    (nbytes,) = struct.unpack_from('<I', data, at + 11)
-    struct.pack_into('<I', data, at + 11, nbytes - 16)          # one message left out
-    mcap.write_bytes(bytes(data))
+    real = cdr.JointStateParser.verify
+
+    def verify(self: cdr.JointStateParser) -> bool:    # each parser's third check fails
+        self.checks = getattr(self, 'checks', 0) + 1
+        return bool(real(self)) and self.checks != 3
+    monkeypatch.setattr(cdr.JointStateParser, 'verify', verify)
     given = 0
-    with pytest.raises(bags._FastReadUnsupported):
-        for item in bags._mcap_payloads(path, '/joint_states'):
+    stream = bags.JointStream(mcap, bags.bag_info(mcap), '/joint_states')
+    with pytest.raises(bags._FastReadUnsupported, match='disagrees'):
+        for _ in stream.blocks():
             given += 1
-    assert given == 2
-    stream = bags.JointStream(path, bags.bag_info(path), '/joint_states')
-    with pytest.raises(bags._FastReadUnsupported):
-        list(stream.blocks())
-    assert len(assert_reads_like_reference(path)) == N
-    _estimate_both(path, tmp_path, 'again', filters=['mkf'])
+    assert given == 3
+    assert len(assert_reads_like_reference(mcap)) == N
+    _estimate_both(mcap, tmp_path, 'again', filters=['mkf'])
 
 
 # --------------------------------------------------------------------------- whole-sequence pipeline
@@ -546,6 +586,36 @@ def test_estimate_writes_the_reference_messages_for_an_experiment(tmp_path: Path
     bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=2500)
     got, _ = _estimate_both(src, tmp_path, 'exp', filters=['mkf'])
     assert got.counts['/estimator/state'] == 2500 and got.counts['/diagnostics'] == 50
+
+
+def test_a_large_input_is_estimated_a_chunk_at_a_time_with_the_same_messages(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    """Bags from LEAN_INPUT_BYTES on go a whole input chunk per block, each output chunk
+    joined and compressed in one call: the very messages of the reference; every output
+    chunk states its size (one-shot and streamed frames alike)."""
+    from mcap.reader import make_reader
+
+    import zstandard
+
+    src = tmp_path / 'exp'
+    bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=7000)
+    assert bags._lean(src)
+    lean = tmp_path / 'lean'
+    bags.estimate_bag(src, lean, model=load_model('xaxis'), filters=['mkf', 'kf'])
+    monkeypatch.setattr(bags, 'LEAN_INPUT_BYTES', 0)
+    assert not bags._lean(src)
+    _estimate_both(src, tmp_path, 'whole', filters=['mkf', 'kf'])
+    assert all_messages(lean) == all_messages(tmp_path / 'whole_False')
+    for out in (lean, tmp_path / 'whole_False'):
+        mcap = next(out.glob('*.mcap'))
+        data = mcap.read_bytes()
+        with open(mcap, 'rb') as f:
+            chunks = make_reader(f).get_summary().chunk_indexes
+        assert len(chunks) > 2
+        for c in chunks:
+            at = c.chunk_start_offset + 9 + 40 + len(c.compression)
+            assert zstandard.frame_content_size(data[at:at + c.compressed_size]) == \
+                c.uncompressed_size
 
 
 def test_estimate_writes_the_reference_messages_for_dirty_input(tmp_path: Path) -> None:
