@@ -1282,12 +1282,70 @@ class _Stop(Exception):
 _PIECE = 1 << 16
 
 
+def _zstd_decompressor() -> Any:
+    try:
+        from backports.zstd import ZstdDecompressor
+    except ImportError:  # pragma: no cover - Python ≥ 3.14
+        from compression.zstd import ZstdDecompressor  # type: ignore[import-not-found,no-redef]
+    return ZstdDecompressor()
+
+
+class _Lazy:
+    """An object made on first use of an attribute (a streaming decompressor's ≈ 0.1 MB
+    only where a frame is streamed)."""
+
+    def __init__(self, make: Callable[[], Any]) -> None:
+        self._make = make
+        self._obj: Any = None
+
+    def __getattr__(self, name: str) -> Any:
+        if self._obj is None:
+            self._obj = self._make()
+        return getattr(self._obj, name)
+
+
+#: chunks up to this size may be decompressed in one call by :func:`_chunk_records`
+_WHOLE_MAX = 16 << 20
+
+
+def _whole_frame(f: Any, csize: int, usize: int, at: int) -> memoryview | None:
+    """A chunk's zstd frame decompressed in one call where its window is the chunk itself
+    (a single-segment frame stating ``usize``: streaming would hold a window as large, plus
+    its pieces): ``f`` is positioned at the frame and left after it.  None (``f`` where it
+    was) where the frame streams in less, or zstandard is missing."""
+    try:
+        import zstandard
+    except ImportError:  # pragma: no cover - mcap depends on zstandard
+        return None
+    start = f.tell()
+    head = f.read(min(csize, 18))
+    f.seek(start)
+    try:
+        params = zstandard.get_frame_parameters(head)
+    except zstandard.ZstdError:
+        return None                            # the streaming path says what is wrong
+    if params.content_size != usize or params.window_size < usize:
+        return None
+    data = f.read(csize)
+    if len(data) != csize:
+        raise _Stop(f'the chunk at byte {at} is cut short')
+    try:
+        out = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize,
+                                                      allow_extra_data=False)
+    except zstandard.ZstdError as err:
+        raise _Stop(f'the chunk at byte {at} does not decompress (zstd: '
+                    f'{str(err) or type(err).__name__})') from err
+    return memoryview(out)
+
+
 def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[tuple[int, bytes]]]:
     """Walk the Chunk record of ``length`` bytes at file offset ``at`` (``f`` positioned
     after its 9-byte head), decompressing a piece at a time: its message count and, with
     ``keep``, its inner records ``(opcode, body)``.  :class:`_Stop` unless it decompresses
     to exactly its declared size (and CRC, if any) and its records tile it.  Memory is a
-    piece and one record (plus the records kept)."""
+    piece and one record (plus the records kept); for a zstd frame whose window is the
+    chunk itself (rosbag2's and rosbags' chunks), where streaming would hold a window as
+    large as the chunk, it is decompressed in one call (:func:`_whole_frame`): the chunk."""
     if length < 40:
         raise _Stop(f'the chunk record at byte {at} is too short ({length} bytes)')
     head = f.read(32)
@@ -1302,11 +1360,7 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
         raise _Stop(f'the chunk at byte {at} declares {usize} uncompressed bytes, more '
                     f'than {MAX_CHUNK_BYTES}')
     if compression == 'zstd':
-        try:
-            from backports.zstd import ZstdDecompressor
-        except ImportError:  # pragma: no cover - Python ≥ 3.14
-            from compression.zstd import ZstdDecompressor  # type: ignore[import-not-found,no-redef]
-        dec: Any = ZstdDecompressor()
+        dec: Any = _Lazy(_zstd_decompressor)       # made only if the frame is streamed
     elif compression == 'lz4':
         from lz4.frame import LZ4FrameDecompressor
         dec = LZ4FrameDecompressor()
@@ -1323,6 +1377,13 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
 
     def pieces() -> Iterator[bytes]:
         nonlocal left
+        if compression == 'zstd' and 0 < usize <= _WHOLE_MAX:
+            whole = _whole_frame(f, left, usize, at)
+            if whole is not None:                  # the frame's window is the chunk itself
+                left = 0
+                for i in range(0, usize, _PIECE):
+                    yield whole[i:i + _PIECE]
+                return
         while left:
             data = f.read(min(left, _PIECE))
             if not data:

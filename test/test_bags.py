@@ -523,3 +523,14 @@ def test_bags_and_the_offline_commands_never_import_rclpy(tmp_path: Path) -> Non
     proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                           timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_innovations_go_to_the_last_state_of_their_stamp_the_last_one_winning() -> None:
+    """read_estimates' matching of innovations to states, vectorised: what a dict of stamp
+    → last state row, filled innovation by innovation, gives (duplicates, misses, empties)."""
+    rng = np.random.default_rng(20261215)
+    for _ in range(300):
+        keys = rng.integers(0, 20, size=int(rng.integers(0, 30)))
+        wanted = rng.integers(-2, 25, size=int(rng.integers(0, 30)))
+        pos = {int(st): k for k, st in enumerate(keys.tolist())}
+        assert bags._last_index_of(keys, wanted).tolist() == [pos.get(int(w), -1) for w in wanted]
