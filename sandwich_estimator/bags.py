@@ -770,6 +770,10 @@ def _joint_fallback(joint: str) -> cdr.Fallback:
     return read
 
 
+#: payloads per call of the joint_states parser (:meth:`JointStream._parse`)
+PARSE_ROWS = 1024
+
+
 class JointStream:
     """The usable samples of ``joint`` on a joint_states topic, streamed block by block.
 
@@ -854,6 +858,19 @@ class JointStream:
 
     def _parse(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
                logs: np.ndarray) -> JointBlock:
+        """A chunk's payloads, parsed :data:`PARSE_ROWS` at a time (the parser's working
+        arrays are a slice's, not the chunk's)."""
+        n = int(starts.shape[0])
+        parts = [self._parse_slice(buf, starts[a:a + PARSE_ROWS], lengths[a:a + PARSE_ROWS],
+                                   logs[a:a + PARSE_ROWS]) for a in range(0, n, PARSE_ROWS)]
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return self._parse_slice(buf, starts, lengths, logs)
+        return JointBlock(*(np.concatenate(cols) for cols in zip(*parts)))
+
+    def _parse_slice(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray,
+                     logs: np.ndarray) -> JointBlock:
         res = self.parser.parse(buf, starts, lengths)
         n = int(starts.shape[0])
         self.stats.messages += n
@@ -2356,10 +2373,12 @@ class _BulkMcap:
     The file has the layout rosbags' own MCAP writer gives (profile ``ros2``, zstd chunks
     with message indexes, the ``rosbag2`` metadata record, a summary with schemas,
     channels, chunk indexes, metadata index and statistics, summary offsets), except that
-    schemas and channels precede the chunks instead of opening the first one.  Chunks come
-    from :meth:`write_chunk` as finished records (built in bulk, :class:`_ChunkStream`) or
-    from :meth:`write` one message at a time; a worker thread compresses and writes them
-    in order (compression releases the GIL), at most two waiting.
+    schemas and channels precede the chunks instead of opening the first one.  Records come
+    from :meth:`write_chunk` in bulk (built as rows, :class:`_ChunkStream`): a whole chunk
+    at once, or piece by piece into an open chunk compressed as they come; or from
+    :meth:`write` one message at a time.  A worker thread compresses and writes them in
+    order (compression releases the GIL), at most two tasks waiting; every chunk's frame
+    states its content size (:func:`_with_content_size`).
     """
 
     def __init__(self, path: Path, compression: Any) -> None:

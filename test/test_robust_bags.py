@@ -558,14 +558,19 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
     assert not over, over
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'not reached for a 0.8 MB bag: a successful read costs a working set of one block above '
-    'the small-bag baseline (measured 2026-12-15 in these forks: estimate +1.9 MiB, +5.0-5.2 '
-    'MiB where a flipped message index sends it through rosbags, which expands a 1 MiB chunk '
-    'about 8x, as evaluate +2.9 and identify +2.5 MiB there; the replay source, which reads '
-    'through rosbags, +4.3-7.0 MiB; evaluate and identify otherwise -0.6-0.4 MiB, an estimate '
-    'bag evaluated +0.9 MiB and plotted +1.3 MiB for 1.2 MB); test_fastbag checks that '
-    "estimate's does not grow with the bag"))
+@pytest.mark.xfail(strict=False, reason=(
+    'at the limit for a 0.8 MB bag, not under it with a margin: over in 11 of 12 runs '
+    'measured 2026-12-15 (under in one full-suite run); not strict, so that neither outcome '
+    'fails the run. '
+    'A read holds one decompressed input chunk, 1 MiB (rosbags and rosbag2 write chunks of '
+    'about 1 MiB; a zstd frame of one segment needs its whole chunk to decompress, streamed '
+    'or not), where the 700-sample baseline holds 0.3 MiB, and evaluate the truth arrays '
+    'besides. Measured in these forks: evaluate +1.4-2.0 MiB against the 1.6 MiB limit, '
+    'estimate +1.0-2.1, identify up to +1.6, replay up to +1.2, an estimate bag (1.2 MB) '
+    'evaluated +0.5-1.0 and plotted +1.2, payload flips (2.1 MB) up to +2.1; memray puts the '
+    'difference in peak allocations at 0.7-1.0 MB for estimate and 1.3-1.4 MB for evaluate '
+    "and identify, the rest is the allocator; test_fastbag checks that estimate's does not "
+    'grow with the bag'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
