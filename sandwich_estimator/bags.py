@@ -42,7 +42,6 @@ zone, no innovation: those are the filter's), one per online estimate and stampe
 from __future__ import annotations
 
 import contextlib
-import itertools
 import json
 import math
 import os
@@ -1095,7 +1094,7 @@ def _check_sequential(chunks: list[Any]) -> list[Any]:
     return chunks
 
 
-class _IndexUnusable(Exception):  # noqa: N818 - a signal, not an error
+class _IndexUnusable(Exception):
     """A chunk's message indexes cannot vouch for every message it holds."""
 
 

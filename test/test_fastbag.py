@@ -593,9 +593,8 @@ def test_a_large_input_is_estimated_a_chunk_at_a_time_with_the_same_messages(
     """Bags from LEAN_INPUT_BYTES on go a whole input chunk per block, each output chunk
     joined and compressed in one call: the very messages of the reference; every output
     chunk states its size (one-shot and streamed frames alike)."""
-    from mcap.reader import make_reader
-
     import zstandard
+    from mcap.reader import make_reader
 
     src = tmp_path / 'exp'
     bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=7000)
