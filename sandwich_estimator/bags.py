@@ -604,7 +604,7 @@ def _fast_raw(path: Path, names: set[str] | None
         names_ = [t for t, _ in parts]
         del parts[:]
         order = np.lexsort((starts, logs))         # by log time, ties in file order
-        mv = memoryview(raw)
+        mv = raw.data                               # a memoryview of the chunk
         for a in range(0, order.shape[0], 1024):    # Python ints for 1024 at a time
             at = order[a:a + 1024]
             for i, s_, n_, log in zip(owner[at].tolist(), starts[at].tolist(),
@@ -936,6 +936,17 @@ def _rosbags_payloads(path: Path, topic: str, block: int = READ_BLOCK
 # --------------------------------------------------------------------------- fast MCAP reading
 
 
+def _zstd_module() -> Any:
+    """The zstd module rosbags brings (``backports.zstd``; ``compression.zstd`` from
+    Python 3.14): the fallback where zstandard (the mcap package's) is missing, and
+    :func:`_chunk_records`' streaming decompressor."""
+    if sys.version_info >= (3, 14):
+        from compression import zstd  # type: ignore[import-not-found]
+    else:
+        from backports import zstd  # type: ignore[import-not-found,no-redef]
+    return zstd
+
+
 def _decompress(data: bytes, compression: str, size: int) -> bytes:
     if compression == '':
         return data
@@ -947,11 +958,7 @@ def _decompress(data: bytes, compression: str, size: int) -> bytes:
         try:
             import zstandard
         except ImportError:  # pragma: no cover - mcap depends on zstandard
-            if sys.version_info >= (3, 14):
-                from compression import zstd  # type: ignore[import-not-found]
-            else:
-                from backports import zstd  # type: ignore[import-not-found,no-redef]
-            d = zstd.ZstdDecompressor()          # bounded: a lying size cannot blow up
+            d = _zstd_module().ZstdDecompressor()   # bounded: a lying size cannot blow up
             out = bytes(d.decompress(data, max_length=size))
             if not d.eof or d.unused_data:
                 msg = f'the data does not decompress to {size} bytes'
@@ -1064,7 +1071,7 @@ def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[s
                 order.update((c.chunk_start_offset, c) for c in chunks)
             if groups:
                 union = _check_sequential(list(order.values())) if merged else sorted(
-                    order.values(), key=lambda c: (c.message_start_time, c.chunk_start_offset))
+                    order.values(), key=_chunk_order)
                 plan.append((Path(storage.path), groups, union))
         for file, groups, union in plan:
             with open(file, 'rb') as f:
@@ -1081,11 +1088,15 @@ def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[s
             reader_cm.__exit__(None, None, None)
 
 
+def _chunk_order(chunk: Any) -> tuple[int, int]:
+    """rosbags' order of a storage's chunks: message start time, then file offset."""
+    return chunk.message_start_time, chunk.chunk_start_offset
+
+
 def _check_sequential(chunks: list[Any]) -> list[Any]:
-    """``chunks`` in rosbags' order (message start time, then file offset);
-    :class:`_FastReadUnsupported` if any two overlap in time (rosbags then merges their
-    messages)."""
-    chunks = sorted(chunks, key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    """``chunks`` in rosbags' order (:func:`_chunk_order`); :class:`_FastReadUnsupported`
+    if any two overlap in time (rosbags then merges their messages)."""
+    chunks = sorted(chunks, key=_chunk_order)
     for a, b in zip(chunks, chunks[1:]):
         if not (a.message_end_time < b.message_start_time or (
                 a.message_end_time == b.message_start_time
@@ -1298,28 +1309,6 @@ class _Stop(Exception):
 _PIECE = 1 << 16
 
 
-def _zstd_decompressor() -> Any:
-    try:
-        from backports.zstd import ZstdDecompressor
-    except ImportError:  # pragma: no cover - Python ≥ 3.14
-        from compression.zstd import ZstdDecompressor  # type: ignore[import-not-found,no-redef]
-    return ZstdDecompressor()
-
-
-class _Lazy:
-    """An object made on first use of an attribute (a streaming decompressor's ≈ 0.1 MB
-    only where a frame is streamed)."""
-
-    def __init__(self, make: Callable[[], Any]) -> None:
-        self._make = make
-        self._obj: Any = None
-
-    def __getattr__(self, name: str) -> Any:
-        if self._obj is None:
-            self._obj = self._make()
-        return getattr(self._obj, name)
-
-
 #: chunks up to this size may be decompressed in one call by :func:`_chunk_records`
 _WHOLE_MAX = 16 << 20
 
@@ -1346,12 +1335,10 @@ def _whole_frame(f: Any, csize: int, usize: int, at: int) -> memoryview | None:
     if len(data) != csize:
         raise _Stop(f'the chunk at byte {at} is cut short')
     try:
-        out = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize,
-                                                      allow_extra_data=False)
-    except zstandard.ZstdError as err:
+        return memoryview(_decompress(data, 'zstd', usize))
+    except Exception as err:                   # whatever the decompressor raises
         raise _Stop(f'the chunk at byte {at} does not decompress (zstd: '
                     f'{str(err) or type(err).__name__})') from err
-    return memoryview(out)
 
 
 def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[tuple[int, bytes]]]:
@@ -1375,13 +1362,15 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     if usize > MAX_CHUNK_BYTES:
         raise _Stop(f'the chunk at byte {at} declares {usize} uncompressed bytes, more '
                     f'than {MAX_CHUNK_BYTES}')
+    # the streaming decompressor, made only where the frame is streamed (≈ 0.1 MB)
+    make: Callable[[], Any] | None
     if compression == 'zstd':
-        dec: Any = _Lazy(_zstd_decompressor)       # made only if the frame is streamed
+        make = _zstd_module().ZstdDecompressor
     elif compression == 'lz4':
         from lz4.frame import LZ4FrameDecompressor
-        dec = LZ4FrameDecompressor()
+        make = LZ4FrameDecompressor
     elif compression == '':
-        dec = None
+        make = None
     else:
         raise _Stop(f'the chunk at byte {at} has an unknown compression {compression!r}')
     left = csize
@@ -1391,7 +1380,7 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     messages = 0
     kept: list[tuple[int, bytes]] = []
 
-    def pieces() -> Iterator[bytes]:
+    def pieces() -> Iterator[bytes | memoryview]:
         nonlocal left
         if compression == 'zstd' and 0 < usize <= _WHOLE_MAX:
             whole = _whole_frame(f, left, usize, at)
@@ -1400,6 +1389,7 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
                 for i in range(0, usize, _PIECE):
                     yield whole[i:i + _PIECE]
                 return
+        dec = make() if make is not None else None
         while left:
             data = f.read(min(left, _PIECE))
             if not data:
@@ -2303,10 +2293,7 @@ def _zstd_compressor(level: int) -> Callable[[bytes], bytes]:
     try:
         import zstandard
     except ImportError:  # pragma: no cover - mcap depends on zstandard
-        if sys.version_info >= (3, 14):
-            from compression import zstd  # type: ignore[import-not-found]
-        else:
-            from backports import zstd  # type: ignore[import-not-found,no-redef]
+        zstd = _zstd_module()
         return lambda data: bytes(zstd.compress(data, level=level))
     return zstandard.ZstdCompressor(level=level).compress
 
@@ -2317,10 +2304,7 @@ def _zstd_stream(level: int) -> Callable[[], Any]:
     try:
         import zstandard
     except ImportError:  # pragma: no cover - mcap depends on zstandard
-        if sys.version_info >= (3, 14):
-            from compression import zstd  # type: ignore[import-not-found]
-        else:
-            from backports import zstd  # type: ignore[import-not-found,no-redef]
+        zstd = _zstd_module()
         return lambda: zstd.ZstdCompressor(level=level)
     c = zstandard.ZstdCompressor(level=level)
     return c.compressobj
@@ -2465,7 +2449,8 @@ class _BulkMcap:
         or buffers that follow one another (compressed one by one, never joined);
         ``index``: channel → (log times, offsets of its records in ``data``); ``more``:
         the chunk stays open for the next call's records, else it is finished."""
-        whole = not more and not self._open_size and isinstance(data, (bytes, bytearray))
+        whole = data if (not more and not self._open_size
+                         and isinstance(data, bytes)) else None
         pieces = [data] if isinstance(data, (bytes, bytearray, memoryview)) else list(data)
         size = sum(memoryview(p).nbytes for p in pieces)
         base = self._open_size
@@ -2481,8 +2466,8 @@ class _BulkMcap:
             pairs[:, 1] = offs + base
             self._open_index.setdefault(cid, []).append(pairs)
         self._open_size += size
-        if whole and size:           # a chunk in one piece: compressed in one call
-            self._end_chunk(data)
+        if whole is not None and size:   # a chunk in one piece: compressed in one call
+            self._end_chunk(whole)
             return
         if size:
             self._submit(self._feed, pieces)
