@@ -1040,8 +1040,8 @@ C_MIN_SAMPLES = 1000
 def auto_backend(spec: KernelSpec, N: int) -> str:
     """The backend ``auto`` picks for ``N`` samples (every one gives the same numbers, bit
     for bit): numba's loop once numba is loaded; else the C loop for ``C_MIN_SAMPLES`` or
-    more where it can be built, and for any number once it is loaded; else numba for long sequences (its import, ≈ 1 s, pays off
-    only there); else the generated scalar loop."""
+    more where it can be built, and for any number once it is loaded; else numba for long
+    sequences (its import, ≈ 1 s, pays off only there); else the generated scalar loop."""
     from . import cloop
 
     loaded = _NUMBA.get('loop') is not None

@@ -390,9 +390,9 @@ class SwitchedKalmanFilter:
         For ``oracle``, ``truth`` is ``(zone, v)``: the true zone and backlash output per
         sample; v[k−1] is taken from it with v[−1] = 0, from a reset filter; or ``(zone, v,
         v_before)``, v[−1] = ``v_before``, which goes on from any state (a sequence run a
-        block at a time, each with the last v of the one before).  Unless ``reference``, one kernel
-        call of :mod:`sandwich_estimator.fast` does the whole sequence (the same numbers as
-        stepping, bit for bit); non-finite inputs take the reference path.
+        block at a time, each with the last v of the one before).  Unless ``reference``,
+        one kernel call of :mod:`sandwich_estimator.fast` does the whole sequence (the same
+        numbers as stepping, bit for bit); non-finite inputs take the reference path.
         """
         u = np.asarray(u, dtype=float)
         y = np.asarray(y, dtype=float)
