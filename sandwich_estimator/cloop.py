@@ -167,7 +167,7 @@ def compiler() -> str | None:
     return shutil.which('cc') or shutil.which('gcc') or shutil.which('clang')
 
 
-def _library(cc: str) -> Path:
+def _library(cc: str, source: str = SOURCE, stem: str = 'sandwich_cloop') -> Path:
     """Where the shared object for this source, these flags and this compiler is kept."""
     from .fast import _cache_dir
 
@@ -177,18 +177,18 @@ def _library(cc: str) -> Path:
     except OSError:
         stamp = real
     machine = os.uname().machine if hasattr(os, 'uname') else sys.platform
-    key = hashlib.sha256('\0'.join((SOURCE, *FLAGS, stamp, machine)).encode())
-    return _cache_dir() / f'sandwich_cloop_{key.hexdigest()[:16]}.so'
+    key = hashlib.sha256('\0'.join((source, *FLAGS, stamp, machine)).encode())
+    return _cache_dir() / f'{stem}_{key.hexdigest()[:16]}.so'
 
 
-def build(cc: str, lib: Path, flags: tuple[str, ...] = FLAGS) -> None:
-    """Compile :data:`SOURCE` into ``lib`` (atomically: a concurrent build is harmless);
-    OSError if the compiler fails."""
+def build(cc: str, lib: Path, flags: tuple[str, ...] = FLAGS, source: str = SOURCE) -> None:
+    """Compile ``source`` (:data:`SOURCE`) into ``lib`` (atomically: a concurrent build is
+    harmless); OSError if the compiler fails."""
     tag = f'{os.getpid()}.tmp'
     src = lib.with_suffix(f'.{tag}.c')
     out = lib.with_suffix(f'.{tag}.so')
     try:
-        src.write_text(SOURCE)
+        src.write_text(source)
         proc = subprocess.run([cc, *flags, '-o', str(out), str(src)], capture_output=True,
                               text=True, timeout=120, check=False)
         if proc.returncode != 0:
@@ -217,41 +217,51 @@ def loaded() -> bool:
 def loop() -> Callable[..., tuple[float, float]] | None:
     """The C loop with :func:`fast._kernel_loop`'s signature, or None (no compiler, the build
     failed, ``SANDWICH_NO_CC=1``); built on the first call on this machine, then cached."""
+    fn: Callable[..., tuple[float, float]] | None = built(
+        _STATE, 'the C loop', SOURCE, 'sandwich_cloop', load, _self_check, 'bit-identical')
+    return fn
+
+
+def built(state: dict[str, Any], what: str, source: str, stem: str,
+          load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str) -> Any:
+    """What ``load_fn`` makes of the shared object of ``source``, or None; built on the first
+    call on this machine and cached (``stem`` names the file), loaded once per process into
+    ``state['loop']``, with ``state['reason']`` saying why not.  A fresh build must pass
+    ``check`` ('' when it gives the Python code's numbers, else what differs); one that does
+    not is kept aside as ``.rejected`` and never loaded."""
     if disabled():
-        _STATE['reason'] = 'SANDWICH_NO_CC is set'
+        state['reason'] = 'SANDWICH_NO_CC is set'
         return None
-    if 'loop' not in _STATE:
-        _STATE['loop'] = None
+    if 'loop' not in state:
+        state['loop'] = None
         cc = compiler()
         if cc is None:
-            _STATE['reason'] = 'no C compiler (cc, gcc or clang) on PATH'
+            state['reason'] = 'no C compiler (cc, gcc or clang) on PATH'
             return None
         try:
-            lib = _library(cc)
+            lib = _library(cc, source, stem)
             rejected = lib.with_suffix('.rejected')
             if rejected.is_file():
-                _STATE['reason'] = (f'the C loop built by {cc} was not bit-identical to the '
-                                    f'Python loop ({rejected})')
+                state['reason'] = f'{what} built by {cc} was not {promise} ({rejected})'
                 return None
             fresh = not lib.is_file()
             if fresh:
-                build(cc, lib)
+                build(cc, lib, source=source)
             try:
-                fn = load(lib)
+                fn = load_fn(lib)
             except OSError:                           # damaged in the cache: once more
-                build(cc, lib)
-                fn, fresh = load(lib), True
+                build(cc, lib, source=source)
+                fn, fresh = load_fn(lib), True
         except (OSError, subprocess.SubprocessError) as err:
-            _STATE['reason'] = f'the C loop could not be built or loaded: {err}'
+            state['reason'] = f'{what} could not be built or loaded: {err}'
             return None
-        bad = _self_check(fn) if fresh else ''        # checked once, when built
+        bad = check(fn) if fresh else ''              # checked once, when built
         if bad:
             os.replace(lib, rejected)
-            _STATE['reason'] = f'the C loop built by {cc} is not bit-identical: {bad}'
+            state['reason'] = f'{what} built by {cc} is not {promise}: {bad}'
             return None
-        _STATE['loop'] = fn
-    loaded: Callable[..., tuple[float, float]] | None = _STATE['loop']
-    return loaded
+        state['loop'] = fn
+    return state['loop']
 
 
 def _self_check(fn: Callable[..., tuple[float, float]]) -> str:

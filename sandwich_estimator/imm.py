@@ -29,7 +29,12 @@ plant (so Δo[0] = 0 and zone 3 is impossible at sample 0).
 Measured (issue 7, 5 seeds, the six DESIGN §2 rows and two further models): within 0.11 %
 of the particle filter with 10 000 particles on every row (1.006–1.165 × oracle), i.e. at
 the Bayesian limit within the particle filter's own Monte Carlo spread; where it gives a
-zone p ≥ 0.9 that zone is right 93–100 % of the time.  About 0.4 ms per sample.
+zone p ≥ 0.9 that zone is right 93–100 % of the time.
+
+The step runs in C (:mod:`.cimm`, built with the system's compiler on first use) where a
+compiler is found: about 6 µs per sample in a whole-sequence ``run``, 40 µs per ``step``
+call, against about 0.5 ms for the numpy step here, which stays the reference and the
+fallback (``backend='python'``).
 """
 
 from __future__ import annotations
@@ -303,7 +308,8 @@ class IMMEstimator:
     :attr:`zone_probabilities` holds (π_1, π_2, π_3) for the zone i_k.
     """
 
-    def __init__(self, model: SandwichModel, config: FilterConfig | None = None) -> None:
+    def __init__(self, model: SandwichModel, config: FilterConfig | None = None, *,
+                 backend: Any = 'auto') -> None:
         self.name = 'imm'
         self.model = model
         self.config = config if config is not None else AugmentedConfig()
@@ -327,7 +333,44 @@ class IMMEstimator:
             (ZONE_MEMORY, (2, 1), (1.0, -1.0), (True, False)),   # c ≥ 0, b < 0
             (ZONE_DOWN, (2, 1), (-1.0, -1.0), (False, False)),   # c < 0, b < 0
         )
+        self._kernel, self._head, self._keep = self._backend(backend)
         self.reset()
+
+    def _backend(self, backend: Any) -> tuple[Any, list[Any], list[np.ndarray]]:
+        """``auto``: the C step (:mod:`.cimm`) where it builds and the augmented state fits,
+        else the Python step; ``python``; or a :class:`~.cimm.Kernel` to use."""
+        from . import cimm
+
+        if isinstance(backend, str):
+            if backend not in ('auto', 'python'):
+                msg = f"imm backend: expected 'auto' or 'python', found {backend!r}"
+                raise ValueError(msg)
+            if backend == 'python' or self.aug.dim > cimm.MAX_DIM:
+                return None, [], []
+            backend = cimm.kernel()
+            if backend is None:
+                return None, [], []
+        keep, head = cimm.Kernel.constants(self.aug, self.Qa, self.R, self._forms, self._form0)
+        return backend, head, keep
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled (to a pipeline's worker process) or deep-copied without the C step: its
+        argument list holds this process's addresses, so the copy takes its own."""
+        state = self.__dict__.copy()
+        for key in ('_kernel', '_head', '_keep'):
+            del state[key]
+        state['_use_c'] = self._kernel is not None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        use_c = state.pop('_use_c')
+        self.__dict__.update(state)
+        self._kernel, self._head, self._keep = self._backend('auto' if use_c else 'python')
+
+    @property
+    def backend(self) -> str:
+        """``c`` or ``python``: which step runs."""
+        return 'python' if self._kernel is None else 'c'
 
     def reset(self) -> None:
         """One component: s = [x̂0; v0; C1 x̂1[0]] — o[−1] = o[0] as in the plant."""
@@ -371,6 +414,19 @@ class IMMEstimator:
         return mean, 0.5 * (cov + cov.T)
 
     def step(self, u: float, y: float | None, truth: Truth | None = None) -> StepResult:
+        if self._kernel is not None:
+            has_y = y is not None and math.isfinite(y)     # not _missing(y)
+            (self.comps, x, Px, zone, v_hat, nu, S, probs, self.s_post, self.P_s_post,
+             self.cross_cov) = self._kernel.step(self._head, self.comps, float(u),
+                                                 y if y is not None and has_y else math.nan,
+                                                 has_y)
+            self.zone_probabilities = probs
+            self.k += 1
+            return StepResult(x, Px, zone, v_hat, nu, S, has_y)
+        return self._step_python(u, y)
+
+    def _step_python(self, u: float, y: float | None) -> StepResult:
+        """The step in numpy: the reference the C step is tested against."""
         m = self.model
         a = self.aug
         n = m.n
@@ -465,10 +521,23 @@ class IMMEstimator:
                           updated)
 
     def run(self, u: np.ndarray, y: np.ndarray, truth: Any = None) -> IMMRunResult:
-        """Step through a whole sequence; the result carries ``zone_probabilities`` (N, 3)."""
-        return run_with_probabilities(self, u, y)
+        """Step through a whole sequence; the result carries ``zone_probabilities`` (N, 3).
+        With the C step, one call for the whole sequence (the same numbers as stepping)."""
+        if self._kernel is None or len(u) == 0:
+            return run_with_probabilities(self, u, y)
+        u = np.asarray(u, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if u.shape != y.shape or u.ndim != 1:
+            msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
+            raise ValueError(msg)
+        (self.comps, x, P, zone, v, nu, S, upd, probs, self.s_post, self.P_s_post,
+         self.cross_cov) = self._kernel.run(self._head, self.comps, u, y)
+        self.zone_probabilities = probs[-1].copy()
+        self.k += len(u)
+        return IMMRunResult(x=x, P=P, zone=zone, v=v, innovation=nu, innovation_var=S,
+                            updated=upd, zone_probabilities=probs)
 
 
 def make_imm(model: SandwichModel, config: FilterConfig | None = None) -> IMMEstimator:
-    """Factory for :data:`sandwich_estimator.filters.ESTIMATORS`."""
+    """Factory for :data:`sandwich_estimator.filters.ESTIMATORS` (the C step where it builds)."""
     return IMMEstimator(model, config)

@@ -651,8 +651,9 @@ def test_consistency_over_50_monte_carlo_runs() -> None:
     """50 runs × 2000 samples, xaxis at the middle noise (Q = 1e-4 I, R = 1e-3), the filter's
     noise equal to the simulation's; every sample counted (no burn-in).
 
-    Consistent, and tested: the oracle (mean NIS 0.996, 94.9 % in band) and ``mkf_aug``
-    (0.992, 94.8 %); the imm, measured once (60 s, too slow for this test): 0.988, 95.0 %.
+    Consistent, and tested: the oracle (mean NIS 0.996, 94.9 % in band), ``mkf_aug``
+    (0.992, 94.8 %) and the node's default ``imm`` (0.988, 95.0 %; its C step, 0.2 s for
+    the 100 000 samples, where the numpy step takes 60 s).
     Not consistent: the MKF (1.46, 91.1 %): it carries v̂[k−1] as if exact, with no variance,
     so the innovations also hold B22 (v − v̂) — its NIS is 1.03 where |v̂ − v| < 0.01 and 1.9
     where it is 0.01–0.05 (half the samples each); the conventional KF (17.7, 17.6 %).
@@ -674,7 +675,10 @@ def test_consistency_over_50_monte_carlo_runs() -> None:
         r = make_estimator('mkf_aug', m).run(s.u, s.y)
         nis.append(r.nis)
     figures['mkf_aug'] = _nis_figures(np.array(nis))
-    for name in ('oracle', 'mkf_aug'):
+    figures['imm'] = _nis_figures(np.array([make_estimator('imm', m).run(s.u, s.y).nis
+                                            for s in sims]))
+    print(figures)
+    for name in ('oracle', 'mkf_aug', 'imm'):
         mean, share = figures[name]
         assert 0.97 <= mean <= 1.03, (name, figures)
         assert 0.94 <= share <= 0.96, (name, figures)
