@@ -405,11 +405,16 @@ class EstimationPipeline:
     def _whole_sequence_ok(self) -> bool:
         """Whether the estimator's ``run`` is its ``step`` in a loop, bit for bit: the paper's
         filters with the generated scalar step (up to ``fast.MAX_SCALAR_ORDER`` states), whose
-        whole-sequence loops do the same operations in the same order.  Other estimators
+        whole-sequence loops do the same operations in the same order, and the ``imm`` with
+        its C step (:mod:`.cimm`, whose ``run`` loops over that step).  Other estimators
         (and larger models, whose step is the numpy reference) take every sample alone."""
+        from .imm import IMMEstimator
+
         est = self.estimator
-        return (type(est) is SwitchedKalmanFilter and est.name in ('mkf', 'mkf_paper', 'kf')
-                and getattr(est, '_scalar', None) is not None
+        fast_run = ((type(est) is SwitchedKalmanFilter and est.name in ('mkf', 'mkf_paper', 'kf')
+                     and getattr(est, '_scalar', None) is not None)
+                    or (type(est) is IMMEstimator and est.backend == 'c'))
+        return (fast_run
                 and not self._gate              # the gate decides sample by sample
                 and self.trace is None)         # the smoother's record, step by step
 
@@ -503,7 +508,8 @@ class EstimationPipeline:
                         breaks.size and breaks[-1] > k) else N
                     if j - k >= MIN_STRETCH:
                         stop = self._stretch(k, j, stamps, us, ys, out_x, out_P, out_z, out_v,
-                                             out_nu, out_S, out_upd, have, snaps, taken, si)
+                                             out_nu, out_S, out_upd, out_p, have, snaps, taken,
+                                             si)
                         si = len(taken)
                         if stop < j:                       # unhealthy there: process resets
                             one(stop)
@@ -575,12 +581,17 @@ class EstimationPipeline:
 
     def _stretch(self, k: int, j: int, stamps: np.ndarray, us: np.ndarray, ys: np.ndarray,
                  out_x: np.ndarray, out_P: np.ndarray, out_z: np.ndarray, out_v: np.ndarray,
-                 out_nu: np.ndarray, out_S: np.ndarray, out_upd: np.ndarray, have: np.ndarray,
-                 snaps: list[int], taken: list[Counters], si: int) -> int:
+                 out_nu: np.ndarray, out_S: np.ndarray, out_upd: np.ndarray,
+                 out_p: np.ndarray | None, have: np.ndarray, snaps: list[int],
+                 taken: list[Counters], si: int) -> int:
         """Samples k … j−1, clean, in one ``run``; returns where to go on (j, or the first
         unhealthy sample, which :meth:`process` then takes)."""
         est = self.estimator
-        saved = (est.x.copy(), est.P.copy(), est.o_prev, est.v_prev, est.k)
+        saved: Any
+        if isinstance(est, SwitchedKalmanFilter):          # its run writes x and P in place
+            saved = (est.x.copy(), est.P.copy(), est.o_prev, est.v_prev, est.k)
+        else:
+            saved = _snapshot(est)
         res = est.run(us[k:j], ys[k:j])
         ok = _healthy_rows(res.x, res.P, res.v)
         every = self._psd_every
@@ -590,7 +601,10 @@ class EstimationPipeline:
         bad = np.flatnonzero(~ok)
         if bad.size:                                       # back to before it; run up to it
             stop = int(bad[0])
-            est.x, est.P, est.o_prev, est.v_prev, est.k = saved
+            if isinstance(est, SwitchedKalmanFilter):
+                est.x, est.P, est.o_prev, est.v_prev, est.k = saved
+            else:
+                _restore(est, saved)
             if stop:
                 res = est.run(us[k:k + stop], ys[k:k + stop])
             j = k + stop
@@ -604,6 +618,8 @@ class EstimationPipeline:
             out_nu[sl] = res.innovation[:L]
             out_S[sl] = res.innovation_var[:L]
             out_upd[sl] = res.updated[:L]
+            if out_p is not None:
+                out_p[sl] = res.zone_probabilities[:L]     # type: ignore[attr-defined]
             have[sl] = True
             nu, S, upd = res.innovation[:L], res.innovation_var[:L], res.updated[:L]
             with np.errstate(all='ignore'):

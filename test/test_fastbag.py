@@ -485,6 +485,8 @@ def _compare_pipelines(filter_: str, stamps: np.ndarray, u: np.ndarray, v: np.nd
         exp = np.array([get(o.result) for _, o in outs])
         # identical arithmetic: equal bit for bit (well within the 1e-12 asked)
         assert same_floats(cat(field), exp), field
+    if outs and outs[0][1].probabilities is not None:      # imm: what ~/zone_probabilities gets
+        assert same_floats(cat('probabilities'), np.array([o.probabilities for _, o in outs]))
     assert cat('zone').tolist() == [o.result.zone for _, o in outs]
     assert cat('updated').tolist() == [o.result.updated for _, o in outs]
     assert [BATCH_REJECTED[r] for r in cat('rejected')] == [o.rejected for _, o in outs]
@@ -495,10 +497,14 @@ def _compare_pipelines(filter_: str, stamps: np.ndarray, u: np.ndarray, v: np.nd
     if hasattr(est_a, 'P'):
         assert same_floats(est_a.x, est_b.x) and same_floats(est_a.P, est_b.P)
         assert (est_a.o_prev, est_a.v_prev, est_a.k) == (est_b.o_prev, est_b.v_prev, est_b.k)
+    if hasattr(est_a, 'comps'):                              # imm: the mixture it goes on from
+        assert est_a.k == est_b.k and len(est_a.comps) == len(est_b.comps)
+        for (la, ma, Pa), (lb, mb, Pb) in zip(est_a.comps, est_b.comps):
+            assert la == lb and same_floats(ma, mb) and same_floats(Pa, Pb)
     return a
 
 
-@pytest.mark.parametrize('filter_', ['mkf', 'mkf_paper', 'kf', 'mkf_aug'])
+@pytest.mark.parametrize('filter_', ['mkf', 'mkf_paper', 'kf', 'mkf_aug', 'imm'])
 @pytest.mark.parametrize('dirty', [False, True])
 def test_process_many_is_process_per_sample(filter_: str, dirty: bool) -> None:
     N = 3000
