@@ -529,18 +529,25 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
             if not isinstance(c_fn, str):             # the C peer for the same orders
                 cands[f'mkf run, C loop -O3, orders {n1}+{n2}'] = per_step(
                     _c_mkf(c_fn, m, seq[0], seq[1]), N_o)
-    # the estimators beyond the paper: their run is a loop over step (no compiled loop)
+    # the estimators beyond the paper: mkf_aug's and pf's run is a loop over step, imm's
+    # its C step in one call (cimm) where it builds; the imm's numpy step beside it
     from .filters import make_estimator
+    from .imm import IMMEstimator
 
     warm = _beyond_warmup()
-    for name, count in (('mkf_aug', n_ref), ('imm', n_ref // 8), ('pf', n_ref // 20)):
+    imm_backend = IMMEstimator(model).backend
+    for name, count in (('mkf_aug', n_ref), ('imm', n_ref), ('pf', n_ref // 20),
+                        ('imm numpy', n_ref // 8)):
         def run_beyond(name: str = name, count: int = count) -> float:
-            est = make_estimator(name, model)
+            est = (IMMEstimator(model, backend='python') if name == 'imm numpy'
+                   else make_estimator(name, model))
             est.run(u[:warm], y[:warm])              # untimed: the pf's imm start
             t0 = time.perf_counter()
             est.run(u[warm:warm + count], y[warm:warm + count])
             return (time.perf_counter() - t0) / count * 1e6
-        cands[beyond_label(name, 'run')] = run_beyond
+        label = ('imm run (whole sequence), numpy step (backend python)' if name == 'imm numpy'
+                 else beyond_label(name, 'run'))
+        cands[label] = run_beyond
     samples = interleaved(cands, repeats)
     rows += [_row('sequence', name, 'us/step', s) for name, s in samples.items()]
     by = {r.name: r for r in rows}
@@ -551,7 +558,14 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
         r = by[beyond_label(name, 'run')]
         r.ratio = r.median / mkf_loop.median  # type: ignore[operator]
         r.ratio_to = f'slower than mkf {mkf_loop.name.split(", ", 1)[1]}'
-        r.note = 'a Python loop over estimator.step'
+        r.note = ('its C step in one call (cimm)' if name == 'imm' and imm_backend == 'c'
+                  else 'a Python loop over estimator.step')
+    slow = by['imm run (whole sequence), numpy step (backend python)']
+    fast_imm = by[beyond_label('imm', 'run')]
+    if slow.median is not None and fast_imm.median is not None:
+        slow.ratio = slow.median / fast_imm.median
+        slow.ratio_to = f'slower than the imm run with the {imm_backend} step'
+        slow.note = 'the reference the C step is tested against'
     for mode in SwitchedKalmanFilter.MODES:
         base = by.get(f'{mode} run, numba loop')
         if base is None or base.median is None:

@@ -10,13 +10,14 @@ one when the library is built and refuses a build that misses it).  The node and
 tools take the same backend on one machine, so what they publish agrees bit for bit; the
 Python step is the reference, and what runs without a compiler or with ``SANDWICH_NO_CC=1``.
 
-One step costs about 3 µs at the X axis's 6 augmented states (the Python step about 600 µs);
-a call from Python, with the mixture copied in and out, about 15 µs.
+A whole-sequence run costs 7–11 µs per sample at the X axis's 6 augmented states (the numpy
+step 0.5–1 ms); one ``step`` call from Python, the mixture copied in and out, 25–45 µs.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 from pathlib import Path
 from typing import Any
@@ -499,6 +500,7 @@ class Kernel:
         return arrays, [aug.dim, aug.n, *ptrs[:7], float(R), *ptrs[7:]]
 
     @staticmethod
+    @functools.lru_cache(maxsize=64)
     def layout(d: int, n: int) -> tuple[int, list[tuple[int, int, tuple[int, ...]]]]:
         """One step's buffer: its length and (offset, length, shape) of lw, mu, P (the
         mixture, in and out), x, Px, res (v, nu, S), probs, s_post, Ps_post, cross."""
@@ -520,12 +522,12 @@ class Kernel:
         buf = np.empty(total)
         lw, mu, P, x, Px, res, probs, s_post, Ps_post, cross = [
             buf[at:at + size].reshape(shape) for at, size, shape in parts]
+        addr = buf.ctypes.data
         for j, (lwj, mj, Pj) in enumerate(comps):
             lw[j] = lwj
             mu[j] = mj
             P[j] = Pj
         nc = ctypes.c_int(len(comps))
-        addr = buf.ctypes.data
         a = [addr + 8 * at for at, _, _ in parts]
         zone = self._step(*head, ctypes.byref(nc), a[0], a[1], a[2], u, y, 1 if has_y else 0,
                           *a[3:])

@@ -32,8 +32,8 @@ the Bayesian limit within the particle filter's own Monte Carlo spread; where it
 zone p ≥ 0.9 that zone is right 93–100 % of the time.
 
 The step runs in C (:mod:`.cimm`, built with the system's compiler on first use) where a
-compiler is found: about 6 µs per sample in a whole-sequence ``run``, 40 µs per ``step``
-call, against about 0.5 ms for the numpy step here, which stays the reference and the
+compiler is found: about 7–11 µs per sample in a whole-sequence ``run``, 25–45 µs per
+``step`` call, against about 0.5 ms for the numpy step here, which stays the reference and the
 fallback (``backend='python'``).
 """
 
@@ -415,11 +415,10 @@ class IMMEstimator:
 
     def step(self, u: float, y: float | None, truth: Truth | None = None) -> StepResult:
         if self._kernel is not None:
-            has_y = y is not None and math.isfinite(y)     # not _missing(y)
+            yv = math.nan if y is None else float(y)
+            has_y = math.isfinite(yv)                      # not _missing(y)
             (self.comps, x, Px, zone, v_hat, nu, S, probs, self.s_post, self.P_s_post,
-             self.cross_cov) = self._kernel.step(self._head, self.comps, float(u),
-                                                 y if y is not None and has_y else math.nan,
-                                                 has_y)
+             self.cross_cov) = self._kernel.step(self._head, self.comps, float(u), yv, has_y)
             self.zone_probabilities = probs
             self.k += 1
             return StepResult(x, Px, zone, v_hat, nu, S, has_y)
