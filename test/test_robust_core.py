@@ -25,6 +25,7 @@ from sandwich_estimator.filters import (
     Truth,
     make_estimator,
 )
+from sandwich_estimator.imm import IMMEstimator
 from sandwich_estimator.model import (
     Backlash,
     SandwichModel,
@@ -549,6 +550,63 @@ def test_a_million_steps_keep_P_healthy() -> None:
             assert np.all(ev[:, 0] >= -1e-12 * np.abs(ev).max(axis=1))
             zones_seen += np.bincount(out.result.zone, minlength=4)
         assert min(zones_seen[1:]) > 0.2 * chunk * chunks, zones_seen   # all zones, often
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n1=st.integers(1, 3), n2=st.integers(1, 3), seed=st.integers(0, 2 ** 32 - 1),
+       log_q=st.floats(-12, 6), log_r=st.floats(-12, 6), log_p0=st.floats(-12, 6),
+       full=st.booleans(), backend=st.sampled_from(['auto', 'python']))
+def test_the_imm_keeps_P_healthy_over_models_and_noise(n1, n2, seed, log_q, log_r, log_p0,
+                                                       full, backend) -> None:
+    """The node's default filter under the same draws as the paper's filters above (its C
+    step where it builds, and the numpy step): after every step the mixture's P[k|k]
+    symmetric to 1e-12 relative, smallest eigenvalue ≥ −1e-12 ‖P‖, x̂, P, v̂ and the zone
+    probabilities finite, and the pipeline's health check (PSD test every step) never fires
+    (measured beforehand on 1000 draws of each backend: none unhealthy)."""
+    rng = np.random.default_rng(seed)
+    m = _random_model(rng, n1, n2, 10.0 ** log_q, 10.0 ** log_r, 10.0 ** log_p0, full)
+    est = make_estimator('imm', m) if backend == 'auto' else IMMEstimator(m, backend='python')
+    N = 60
+    u = rng.normal(size=N) * 3.0
+    y = rng.normal(size=N) * 3.0
+    y[rng.random(N) < 0.1] = math.nan                   # some predict-only steps
+    for k in range(N):
+        r = est.step(float(u[k]), None if math.isnan(y[k]) else float(y[k]))
+        _assert_healthy(r.P, f'P[k|k] at step {k}')
+        assert np.all(np.isfinite(r.x)) and math.isfinite(r.v)
+        p = est.zone_probabilities                      # type: ignore[attr-defined]
+        assert np.all(np.isfinite(p)) and abs(float(np.sum(p)) - 1.0) <= 1e-12
+        assert fast.psd_ok(r.P)
+    pipe = EstimationPipeline(m, PipelineConfig(filter='imm', psd_every=1))
+    for k in range(N):
+        pipe.process(T0 + k * pipe.period_ns, float(u[k]), float(y[k]))
+    assert pipe.rejected['unhealthy'] == 0 and pipe.resets == 0
+
+
+def test_a_million_imm_steps_keep_P_healthy() -> None:
+    """The 10⁶-step soak of the node's default filter, through its whole-sequence run (the
+    C step where it builds): the X axis at the middle noise (a 20 000-sample plant run,
+    tiled).  Every step's P[k|k] finite, symmetric to 1e-12 relative, smallest eigenvalue
+    ≥ −1e-12 ‖P‖; every zone often."""
+    m, sim = _xaxis(20_000)
+    chunk, chunks = 100_000, 10
+    U = np.tile(sim.u, chunk // 20_000)
+    Y = np.tile(sim.y, chunk // 20_000)
+    est = make_estimator('imm', m)
+    zones_seen = np.zeros(4, dtype=np.int64)
+    for _ in range(chunks):
+        out = est.run(U, Y)
+        Ps = out.P
+        assert np.all(np.isfinite(Ps)) and np.all(np.isfinite(out.x))
+        assert np.all(np.isfinite(out.zone_probabilities))  # type: ignore[attr-defined]
+        scale = np.max(np.abs(Ps), axis=(1, 2))
+        asym = np.max(np.abs(Ps - Ps.transpose(0, 2, 1)), axis=(1, 2))
+        assert np.all(asym <= 1e-12 * scale)
+        ev = np.linalg.eigvalsh(Ps)
+        assert np.all(ev[:, 0] >= -1e-12 * np.abs(ev).max(axis=1))
+        zones_seen += np.bincount(out.zone, minlength=4)
+    assert est.k == chunk * chunks                      # type: ignore[attr-defined]
+    assert min(zones_seen[1:]) > 0.2 * chunk * chunks, zones_seen   # all zones, often
 
 
 def _indefinite_like(P: np.ndarray) -> np.ndarray:
