@@ -327,12 +327,15 @@ def test_innovation_gate_is_off_by_default() -> None:
     assert pipe.skipped == 0 and all(o.result.updated for o in outs)
 
 
-def test_innovation_gate_rejects_outliers_and_almost_no_good_samples() -> None:
-    """1 % of 10 000 samples at 20σ (σ = √R), gate ν²/S > 8.81, on ``mkf_aug``.
+@pytest.mark.parametrize('filt', ['mkf_aug', 'imm'])
+def test_innovation_gate_rejects_outliers_and_almost_no_good_samples(filt: str) -> None:
+    """1 % of 10 000 samples at 20σ (σ = √R), gate ν²/S > 8.81, on ``mkf_aug`` and the
+    node's default ``imm``.
 
     Every outlier is rejected (``outlier``, a predict-only step); ≤ 0.5 % of the good
-    samples are (measured: 0.22 %, seeds 0–2: 0.22–0.34 %); pooled RMSE on the good samples
-    within 1.05× the clean ungated run's (measured 1.009×; without the gate 1.33×).
+    samples are (measured, ``mkf_aug``: 0.22 %, seeds 0–2: 0.22–0.34 %; ``imm`` 0.24 %);
+    pooled RMSE on the good samples within 1.05× the clean ungated run's (measured 1.009×,
+    ``imm`` 1.011×; without the gate 1.33×, 1.31×).
 
     The default ``mkf`` cannot be gated so: its NIS averages 1.47 (it carries v̂[k−1] as
     exact, see the consistency test), so 2.6–3.6 % of its good samples exceed 8.81 and the
@@ -349,7 +352,7 @@ def test_innovation_gate_rejects_outliers_and_almost_no_good_samples() -> None:
     rmse = {}
     for name, gate, v in (('clean', None, sim.y / m.velocity_scale), ('gated', GATE, vel),
                           ('ungated', None, vel)):
-        pipe = EstimationPipeline(m, PipelineConfig(filter='mkf_aug', nis_gate=gate))
+        pipe = EstimationPipeline(m, PipelineConfig(filter=filt, nis_gate=gate))
         outs = _feed(pipe, stamps, sim.u, v)
         x, P = _stack(outs)
         assert np.all(np.isfinite(x)) and np.all(np.isfinite(P))
@@ -360,10 +363,15 @@ def test_innovation_gate_rejects_outliers_and_almost_no_good_samples() -> None:
             assert not any(o.result.updated for o, r in zip(outs, rejected) if r)
             assert pipe.rejected['outlier'] == int(rejected.sum())
             share_good = float(rejected[good].mean())
+            print(filt, 'good samples gated', share_good)
             assert share_good <= 0.005, share_good
             assert pipe.inflations == 0
     assert rmse['gated'] <= 1.05 * rmse['clean'], rmse
     assert rmse['ungated'] > 1.2 * rmse['clean'], rmse       # the gate is what helps
+    print(filt, 'RMSE gated / clean', rmse['gated'] / rmse['clean'], 'ungated / clean',
+          rmse['ungated'] / rmse['clean'])
+    if filt != 'mkf_aug':
+        return
     # the mkf's figure (see the docstring): far more good samples gated
     mkf = EstimationPipeline(m, PipelineConfig(filter='mkf', nis_gate=GATE))
     outs = _feed(mkf, stamps, sim.u, vel)
