@@ -88,14 +88,17 @@ def _assert_same_as_process_many(m, config: PipelineConfig, stamps, u, vel, outs
 # --------------------------------------------------------------------------- item 1
 
 
-def test_nan_and_inf_samples_are_counted_predicted_only_and_cost_little_accuracy() -> None:
-    """100 NaN and 50 ±Inf among 10 000 samples, in the voltage or the velocity.
+@pytest.mark.parametrize('filt', ['mkf', 'imm'])
+def test_nan_and_inf_samples_are_counted_predicted_only_and_cost_little_accuracy(
+        filt: str) -> None:
+    """100 NaN and 50 ±Inf among 10 000 samples, in the voltage or the velocity, for the
+    pipeline's default ``mkf`` and the node's default ``imm``.
 
     Exactly 150 rejected; each a predict-only step (a bad voltage: the last good one held,
     and its velocity unused); the estimates are those of the estimator stepped by hand that
     way, bit for bit; all finite.  Measured (seed 0): pooled RMSE on the other samples
-    1.020× the clean run's (seeds 0–4: 1.002–1.026×; the L1 state x12, which a held voltage
-    drives directly, up to 1.058× alone).
+    1.003× the clean run's for ``mkf``, 1.002× for ``imm`` (seeds 0–4: 1.002–1.004×,
+    1.002–1.006×; measured 2026-12-15).
     """
     N = 10_000
     m, sim = _xaxis(N)
@@ -112,7 +115,7 @@ def test_nan_and_inf_samples_are_counted_predicted_only_and_cost_little_accuracy
         else:
             vel[k] = value
         reason[k] = 'bad_voltage' if volt else 'bad_velocity'
-    pipe = EstimationPipeline(m)
+    pipe = EstimationPipeline(m, PipelineConfig(filter=filt))
     stamps = T0 + np.arange(N) * pipe.period_ns
     outs = _feed(pipe, stamps, u, vel)
     assert pipe.skipped == 150
@@ -130,18 +133,19 @@ def test_nan_and_inf_samples_are_counted_predicted_only_and_cost_little_accuracy
             u_held[k] = u_held[k - 1]
     y_hand = vel * m.velocity_scale
     y_hand[[r is not None for r in reason]] = math.nan
-    ref = make_estimator('mkf', m).run(u_held, y_hand)
+    ref = make_estimator(filt, m).run(u_held, y_hand)
     np.testing.assert_array_equal(x, ref.x)
     np.testing.assert_array_equal(P, ref.P)
     # accuracy on the other samples, against a clean run
-    clean = EstimationPipeline(m)
+    clean = EstimationPipeline(m, PipelineConfig(filter=filt))
     xc, _ = _stack(_feed(clean, stamps, sim.u, sim.y / m.velocity_scale))
     rest = np.ones(N, dtype=bool)
     rest[idx] = False
     rest[:200] = False
     ratio = _rmse(x[rest], sim.x[rest]) / _rmse(xc[rest], sim.x[rest])
+    print(filt, 'RMSE on the other samples / clean', ratio)
     assert 1.0 <= ratio <= 1.05, ratio
-    _assert_same_as_process_many(m, PipelineConfig(), stamps, u, vel, outs, pipe)
+    _assert_same_as_process_many(m, PipelineConfig(filter=filt), stamps, u, vel, outs, pipe)
 
 
 def test_absurd_finite_values_are_counted_like_non_finite_ones() -> None:
