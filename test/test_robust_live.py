@@ -139,9 +139,11 @@ def l2_error(x: np.ndarray, truth: np.ndarray) -> float:
 # --------------------------------------------------------------------------- 1. NaN / Inf
 
 
+@pytest.mark.parametrize('filt', ['mkf', 'imm'])
 def test_nan_and_inf_are_predict_only_steps_counted_and_cost_little_accuracy(
-        harness: Harness) -> None:
-    """100 NaN and 50 ±Inf among 10 000 samples, in velocity or voltage."""
+        harness: Harness, filt: str) -> None:
+    """100 NaN and 50 ±Inf among 10 000 samples, in velocity or voltage; the ``mkf`` and the
+    node's default ``imm``."""
     N = 10_000
     sim = plant(N, seed=7)
     rng = np.random.default_rng(11)
@@ -153,7 +155,7 @@ def test_nan_and_inf_are_predict_only_steps_counted_and_cost_little_accuracy(
     u[nan_u] = math.nan
     vel[inf_vel] = rng.choice([-math.inf, math.inf], size=25)
     u[inf_u] = rng.choice([-math.inf, math.inf], size=25)
-    live = Live(harness)
+    live = Live(harness, {'filter': filt})
     live.send([msg(T0 + k * T, u[k], vel[k]) for k in range(N)])
 
     assert live.est.published == N and len(live.states) == N
@@ -164,7 +166,7 @@ def test_nan_and_inf_are_predict_only_steps_counted_and_cost_little_accuracy(
 
     # the bare estimator stepped by hand: a bad sample is predict-only, a bad voltage the
     # last good one held
-    ref = make_estimator('mkf', MODEL, FilterConfig())
+    ref = make_estimator(filt, MODEL, FilterConfig())
     held = 0.0
     x_ref, P_ref, updated = [], [], []
     for k in range(N):
@@ -187,7 +189,8 @@ def test_nan_and_inf_are_predict_only_steps_counted_and_cost_little_accuracy(
 
     # accuracy on the other samples against a clean run (the core on the clean samples;
     # the node equals the core, test_nodes_inprocess)
-    clean = offline([(T0 + k * T, sim.u[k], sim.y[k] / SCALE) for k in range(N)])
+    clean = offline([(T0 + k * T, sim.u[k], sim.y[k] / SCALE) for k in range(N)],
+                    filter=filt)
     x_clean = np.array([o.result.x for o in clean])
     rest = np.ones(N, dtype=bool)
     rest[bad] = False
@@ -195,7 +198,7 @@ def test_nan_and_inf_are_predict_only_steps_counted_and_cost_little_accuracy(
     l2_live, l2_clean = l2_error(x[rest], sim.x[rest]), l2_error(x_clean[rest], sim.x[rest])
     all_live = float(np.sqrt(np.mean((x[rest] - sim.x[rest]) ** 2)))
     all_clean = float(np.sqrt(np.mean((x_clean[rest] - sim.x[rest]) ** 2)))
-    print(f'150 bad of {N}: rejected {dict(live.est.pipeline.rejected)}; max |Δ| vs hand-stepped '
+    print(f'{filt}: 150 bad of {N}: rejected {dict(live.est.pipeline.rejected)}; max |Δ| vs hand-stepped '
           f'x {dx:.2g}, P {dP:.2g}; L2 RMSE {l2_live:.5g} vs clean {l2_clean:.5g} '
           f'(ratio {l2_live / l2_clean:.4f}); all states {all_live / all_clean:.4f}')
     assert l2_live <= 1.05 * l2_clean
