@@ -930,7 +930,7 @@ def _live_child(opts: dict[str, Any]) -> dict[str, Any]:
     ul = u.tolist()
     logs = tempfile.mkdtemp(prefix='sandwich-bench-live-')
     procs = []
-    # mkf, the filter of the goals (the node's default, imm, costs ~0.4 ms more per sample)
+    # mkf, the filter of the goals (the node's default, imm, costs ~40 µs more per sample)
     for name, cmd in (('estimator', [sys.executable, '-m', 'sandwich_estimator.ros.estimator_node',
                                      '--ros-args', '-p', 'filter:=mkf']),
                       ('echo', [sys.executable, '-c', ECHO_NODE])):

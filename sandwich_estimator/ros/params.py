@@ -109,7 +109,7 @@ class ParamSpec:
 #: what the estimator node's ``filter`` accepts: every practical estimator and the pf
 NODE_FILTERS: tuple[str, ...] = (*PRACTICAL, 'pf')
 #: the node's default filter: the most accurate one that keeps up with the rig's 50 Hz
-#: (issue 7; about 0.4 ms per sample)
+#: (issue 7; about 50 µs per sample with its C step, 0.5 ms with the numpy one)
 DEFAULT_FILTER = 'imm'
 
 ESTIMATOR_PARAMETERS: tuple[ParamSpec, ...] = (
@@ -119,7 +119,7 @@ ESTIMATOR_PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=True, nonempty=True),
     ParamSpec('filter', DEFAULT_FILTER, f'Estimator, one of {", ".join(NODE_FILTERS)}. '
               'imm (the default: the most accurate filter that keeps up with the sample rate, '
-              'about 0.4 ms per sample) mixes the three zone models and publishes '
+              'about 50 us per sample, 0.5 ms without a C compiler) mixes the three zone models and publishes '
               '~/zone_probabilities; mkf is the switched model with an update on every '
               'sample, mkf_paper the update gated as printed (eq. 14), kf the conventional '
               'filter (backlash ignored; it has no zone and publishes ~/zone 0), mkf_aug the '
