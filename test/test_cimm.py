@@ -150,8 +150,9 @@ def test_the_python_step_is_what_runs_without_a_c_compiler(monkeypatch: pytest.M
 @needs_c
 def test_a_c_step_that_misses_the_numpy_step_is_rejected_once_built(
         monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
-    """The self-check run on every fresh build: the real step passes; one whose innovation
-    variance is off by one part in a million is set aside (``.rejected``) and never used."""
+    """The self-check run on every fresh build: the real step passes; one that puts one state
+    of one sample off by a millionth of the largest is set aside (``.rejected``) and never
+    used."""
     good = cimm.kernel()
     assert good is not None and cimm._self_check(good) == ''
 
