@@ -308,6 +308,59 @@ def test_ten_seconds_of_silence_then_data_again(max_fill: int) -> None:
                                atol=1e-9 * float(np.max(np.abs(xc))))
 
 
+@pytest.mark.parametrize('max_fill', [1000, 100])
+def test_ten_seconds_of_silence_then_data_again_for_the_imm(max_fill: int) -> None:
+    """Item 4 for the node's default ``imm``, the same record as above: filled (or
+    re-initialised) as the policy says; during the fill the mixture's prior covariance
+    grows but stays finite, symmetric and positive definite; back within 2× its steady L2
+    error inside 100 samples, and 100 samples after the data resume the estimates are those
+    of a run that never had the gap (to 1e-9 of their scale)."""
+    before, silent, after = 3000, 500, 1000
+    N = before + silent + after
+    m, sim = _xaxis(N)
+    n1 = m.n1
+    pipe = EstimationPipeline(m, PipelineConfig(filter='imm', max_fill=max_fill))
+    T = pipe.period_ns
+    est = pipe.estimator
+    fill_P: list[np.ndarray] = []
+    inner = est.step
+
+    def recording_step(u, y, truth=None):
+        r = inner(u, y)
+        if y is None:
+            fill_P.append(est.collapsed_prior()[1])    # type: ignore[attr-defined]
+        return r
+    est.step = recording_step                           # type: ignore[method-assign]
+    ks = np.r_[0:before, before + silent:N]
+    vel = sim.y / m.velocity_scale
+    outs = [pipe.process(T0 + int(k) * T, float(sim.u[k]), float(vel[k])) for k in ks]
+    x, _ = _stack(outs)
+    assert np.all(np.isfinite(x))
+    if max_fill >= silent:
+        assert (pipe.gaps, pipe.lost, pipe.resets) == (1, silent, 0)
+        assert len(fill_P) == silent
+        for P in fill_P:
+            assert np.all(np.isfinite(P))
+            np.testing.assert_array_equal(P, P.T)
+            np.linalg.cholesky(P)                          # positive definite
+        assert np.trace(fill_P[-1]) > 2.0 * np.trace(fill_P[0])
+    else:
+        assert (pipe.gaps, pipe.lost, pipe.resets) == (1, 0, 1)
+        assert fill_P == []
+    e = _l2_err(x, sim.x[ks], n1)
+    steady = float(np.sqrt(np.mean(e[500:before] ** 2)))
+    rolling = np.sqrt(np.convolve(e[before:] ** 2, np.ones(10) / 10, mode='valid'))
+    back = int(np.argmax(rolling <= 2.0 * steady))
+    print(f'imm, max_fill {max_fill}: back within 2x the steady L2 error after {back + 10} '
+          f'samples; trace of the prior {np.trace(fill_P[0]) if fill_P else 0:.3g} -> '
+          f'{np.trace(fill_P[-1]) if fill_P else 0:.3g}')
+    assert rolling[back] <= 2.0 * steady and back + 10 <= 100, back
+    clean = EstimationPipeline(m, PipelineConfig(filter='imm'))
+    xc, _ = _stack(_feed(clean, T0 + np.arange(N) * T, sim.u, vel))
+    np.testing.assert_allclose(x[before + 100:], xc[before + silent + 100:], rtol=0,
+                               atol=1e-9 * float(np.max(np.abs(xc))))
+
+
 # --------------------------------------------------------------------------- item 6
 
 
