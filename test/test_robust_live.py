@@ -396,13 +396,15 @@ def test_ten_seconds_of_silence_warn_stale_hold_and_reconverge(harness: Harness)
 # --------------------------------------------------------------------------- 5. time jumps
 
 
+@pytest.mark.parametrize('filt', ['mkf', 'imm'])
 def test_a_bag_looped_under_sim_time_restarts_the_filter_on_every_loop(
-        harness: Harness, tmp_path: Path) -> None:
+        harness: Harness, tmp_path: Path, filt: str) -> None:
+    """The paper's ``mkf`` and the node's default ``imm``."""
     N, plays = 300, 4
     bag = tmp_path / 'exp'
     bags.write_experiment(bag, bags.SCENARIOS['xaxis_square_sine'], samples=N)
     h = harness
-    est = h.node(EstimatorNode, params={'filter': 'mkf', 'use_sim_time': True})
+    est = h.node(EstimatorNode, params={'filter': filt, 'use_sim_time': True})
     states = h.collect(JointState, '/estimator/state')
     diags = h.collect(DiagnosticArray, '/diagnostics')
     h.spin_until(lambda: est.pub_state.get_subscription_count() >= 1
@@ -421,12 +423,12 @@ def test_a_bag_looped_under_sim_time_restarts_the_filter_on_every_loop(
     st = stamps(states).reshape(plays, N)
     assert all(st[i].tolist() == [r.stamp_ns for r in recorded] for i in range(plays))
     diffs = [float(np.max(np.abs(x[i] - x[0]))) for i in range(1, plays)]
-    core = offline([(r.stamp_ns, r.u, r.velocity) for r in recorded])
+    core = offline([(r.stamp_ns, r.u, r.velocity) for r in recorded], filter=filt)
     d_core = float(np.max(np.abs(x[0] - np.array([o.result.x for o in core]))))
     est.publish_diagnostics()
     h.spin_until(lambda: len(diags) > 0 and conv.status_values(diags.last.status[0])
                  .get('restarts') == str(plays - 1), what='/diagnostics counting the restarts')
-    print(f'{plays} plays of {N}: restarts {est.pipeline.restarts}, clock jumps back {est.clock_jumps}, '
+    print(f'{filt}: {plays} plays of {N}: restarts {est.pipeline.restarts}, clock jumps back {est.clock_jumps}, '
           f'max |Δx| loop i vs loop 1: {diffs}, loop 1 vs the core {d_core:.3g}')
     assert est.pipeline.restarts == plays - 1 and est.clock_jumps == plays - 1
     assert max(diffs) <= 1e-9 and d_core <= 1e-9
