@@ -318,13 +318,17 @@ def test_shuffled_duplicated_and_zero_stamps_are_dropped_by_reason(harness: Harn
 # --------------------------------------------------------------------------- 4. silence
 
 
-def test_ten_seconds_of_silence_warn_stale_hold_and_reconverge(harness: Harness) -> None:
-    """use_sim_time, /clock driven by the test: no sleeping for the 10 s."""
+@pytest.mark.parametrize('filt', ['mkf', 'imm'])
+def test_ten_seconds_of_silence_warn_stale_hold_and_reconverge(harness: Harness,
+                                                               filt: str) -> None:
+    """use_sim_time, /clock driven by the test: no sleeping for the 10 s; the ``mkf`` and
+    the node's default ``imm``."""
     pre, gap, post = 1000, 500, 400
     N = pre + gap + post
     sim = plant(N, seed=10)
     vel = sim.y / SCALE
-    live = Live(harness, {'use_sim_time': True, 'stale_timeout': 2.0}, clock=True)
+    live = Live(harness, {'filter': filt, 'use_sim_time': True, 'stale_timeout': 2.0},
+                clock=True)
     before = [k for k in range(pre)]
     after = [k for k in range(pre + gap, N)]
 
@@ -360,7 +364,7 @@ def test_ten_seconds_of_silence_warn_stale_hold_and_reconverge(harness: Harness)
     eig = np.linalg.eigvalsh(P)
     assert eig.min() > 0
     # the hold policy, stepped by hand: 500 predict steps with the last input held
-    ref = make_estimator('mkf', MODEL, FilterConfig())
+    ref = make_estimator(filt, MODEL, FilterConfig())
     for k in before:
         ref.step(sim.u[k], vel[k] * SCALE)
     P_pred = []
@@ -373,10 +377,17 @@ def test_ten_seconds_of_silence_warn_stale_hold_and_reconverge(harness: Harness)
     steady = np.linalg.eigvalsh(P[pre - 1]).max()
     grown = lam_pred[-1].max()
     trace = np.trace(np.array(P_pred), axis1=1, axis2=2)
-    # P grows through the silence, to the stationary prediction of the stable model: never
-    # below the last posterior, and bounded (it has settled well before the 500th step)
+    # P grows through the silence: never below the last posterior, and bounded.  The mkf's
+    # goes to the stationary prediction of the stable model (settled well before the 500th
+    # step).  The imm's is a mixture's: it peaks (trace 0.104 after 258 steps, measured)
+    # and then falls slowly (0.099 after 500, 0.082 after 2000) as the weight of its
+    # zone-1 branch, far from the memory zone's, decays (0.011 after 100 steps, 0.001
+    # after 2000)
     assert trace.min() > np.trace(P[pre - 1]) and grown > 5 * steady
-    assert abs(trace[-1] - trace[-100]) <= 1e-3 * trace[-1]
+    if filt == 'mkf':
+        assert abs(trace[-1] - trace[-100]) <= 1e-3 * trace[-1]
+    else:
+        assert trace.max() < 1.0 and trace[-1] <= trace.max()
     # re-convergence: the L2 error over a 10-sample window back within 2× its steady value
     err = np.sqrt(np.mean((x[:, MODEL.n1:] - sim.x[before + after][:, MODEL.n1:]) ** 2, axis=1))
     steady_err = float(np.sqrt(np.mean(err[BURN_IN:pre] ** 2)))
@@ -384,7 +395,7 @@ def test_ten_seconds_of_silence_warn_stale_hold_and_reconverge(harness: Harness)
     window = 10
     rms = np.sqrt(np.convolve(post_err ** 2, np.ones(window) / window, mode='valid'))
     back = int(np.argmax(rms <= 2 * steady_err)) + window
-    print(f'silence: levels {seen}; P λmax steady {steady:.3g}, after 500 predicts {grown:.3g} '
+    print(f'{filt}, silence: levels {seen}; P λmax steady {steady:.3g}, after 500 predicts {grown:.3g} '
           f'(trace peak {trace.max():.3g}, final {trace[-1]:.3g}) '
           f'(λmin over all published {eig.min():.3g}); L2 error steady {steady_err:.4g}, first '
           f'post-gap {post_err[0]:.4g}, back within 2× after {back} samples, RMS of samples '
