@@ -445,6 +445,31 @@ int imm_step(int d, int n, const double *F, const double *c, const double *h, co
     return zone_out;
 }
 
+/* imm_step from the mixture block mix_in (lw (3), mu (3 x d), P (3 x d x d)) of nc_in
+   components into the block mix (the same layout), the model given by ctx: d, n and the
+   addresses of F, c, h, dd, G, Cy, Qa, forms, form0 (as int64), and R.  Outputs in one
+   block: x (n), Px (n x n), res (v, nu, S, the new component count), probs (3), s_post (d),
+   Ps_post (d x d), cross (d x d).  Returns the zone. */
+int imm_step_from(const int64_t *ctx, double R, int nc_in, const double *mix_in, double *mix,
+                  double u, double y, int has_y, double *out)
+{
+    int d = (int)ctx[0], n = (int)ctx[1], nc = nc_in;
+    const double *F = (const double *)(intptr_t)ctx[2], *c = (const double *)(intptr_t)ctx[3];
+    const double *h = (const double *)(intptr_t)ctx[4], *dd = (const double *)(intptr_t)ctx[5];
+    const double *G = (const double *)(intptr_t)ctx[6], *Cy = (const double *)(intptr_t)ctx[7];
+    const double *Qa = (const double *)(intptr_t)ctx[8];
+    const double *forms = (const double *)(intptr_t)ctx[9];
+    const double *form0 = (const double *)(intptr_t)ctx[10];
+    memcpy(mix, mix_in, sizeof(double) * (size_t)(3 + 3 * d + 3 * d * d));
+    double *x = out, *Px = x + n, *res = Px + n * n, *probs = res + 4, *s_post = probs + 3;
+    double *Ps_post = s_post + d, *cross = Ps_post + d * d;
+    int zone = imm_step(d, n, F, c, h, dd, G, Cy, Qa, R, forms, form0, &nc, mix, mix + 3,
+                        mix + 3 + 3 * d, u, y, has_y, x, Px, res, probs, s_post, Ps_post,
+                        cross);
+    res[3] = (double)nc;
+    return zone;
+}
+
 /* imm_step over a whole sequence; per sample: x, Px, zone, v, nu, S, updated, probs */
 void imm_run(int d, int n, const double *F, const double *c, const double *h, const double *dd,
              const double *G, const double *Cy, const double *Qa, double R,
@@ -481,81 +506,93 @@ class Kernel:
     def __init__(self, lib: Path) -> None:
         so = ctypes.CDLL(str(lib))
         vp, i32, f64 = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
-        head: list[Any] = [i32, i32, *[vp] * 7, f64, vp, vp, vp, vp, vp, vp]
-        self._step = so.imm_step
+        head: list[Any] = [i32, i32, *[vp] * 7, f64, vp, vp]
+        self._step = so.imm_step_from
         self._step.restype = i32
-        self._step.argtypes = [*head, f64, f64, i32, *[vp] * 7]
+        self._step.argtypes = [vp, f64, i32, vp, vp, f64, f64, i32, vp]
         self._run = so.imm_run
         self._run.restype = None
-        self._run.argtypes = [*head, ctypes.c_int64, *[vp] * 13]
+        self._run.argtypes = [*head, vp, vp, vp, vp, ctypes.c_int64, *[vp] * 13]
 
     @staticmethod
     def constants(aug: Any, Qa: np.ndarray, R: float, forms: np.ndarray,
                   form0: np.ndarray) -> tuple[list[np.ndarray], list[Any]]:
-        """The model's arrays (kept alive by the caller) and the leading arguments."""
+        """The model's arrays (kept alive by the caller, with the step's context block of
+        their addresses last) and the leading arguments of a run (d, n, the arrays, R)."""
         f8 = np.float64
         arrays = [np.ascontiguousarray(a, dtype=f8) for a in (
             aug.F, aug.c, aug.h, aug.d, aug.G, aug.Cy, Qa, forms, form0)]
         ptrs = [a.ctypes.data for a in arrays]
-        return arrays, [aug.dim, aug.n, *ptrs[:7], float(R), *ptrs[7:]]
+        ctx = np.array([aug.dim, aug.n, *ptrs], dtype=np.int64)
+        return [*arrays, ctx], [aug.dim, aug.n, *ptrs[:7], float(R), *ptrs[7:], ctx.ctypes.data]
+
+    @staticmethod
+    def pack(d: int, comps: list[tuple[float, np.ndarray, np.ndarray]]) -> np.ndarray:
+        """The mixture as one block: log weights (3), means (3, d), covariances (3, d, d);
+        the slots past ``len(comps)`` zero."""
+        mix = np.zeros(3 + 3 * d + 3 * d * d)
+        for j, (lw, mu, P) in enumerate(comps):
+            mix[j] = lw
+            mix[3 + j * d:3 + (j + 1) * d] = mu
+            mix[3 + 3 * d + j * d * d:3 + 3 * d + (j + 1) * d * d] = np.ravel(P)
+        return mix
+
+    @staticmethod
+    def unpack(d: int, nc: int, mix: np.ndarray) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        """The components of a block (views of it)."""
+        mu = mix[3:3 + 3 * d].reshape(3, d)
+        P = mix[3 + 3 * d:].reshape(3, d, d)
+        return [(float(mix[j]), mu[j], P[j]) for j in range(nc)]
 
     @staticmethod
     @functools.lru_cache(maxsize=64)
-    def layout(d: int, n: int) -> tuple[int, list[tuple[int, int, tuple[int, ...]]]]:
-        """One step's buffer: its length and (offset, length, shape) of lw, mu, P (the
-        mixture, in and out), x, Px, res (v, nu, S), probs, s_post, Ps_post, cross."""
-        parts: list[tuple[int, int, tuple[int, ...]]] = []
-        at = 0
-        shapes: tuple[tuple[int, ...], ...] = (
-            (3,), (3, d), (3, d, d), (n,), (n, n), (3,), (3,), (d,), (d, d), (d, d))
-        for shape in shapes:
-            size = math.prod(shape)
-            parts.append((at, size, shape))
-            at += size
-        return at, parts
+    def layout(d: int, n: int) -> tuple[int, int]:
+        """One step's buffer: the new mixture's block, then the outputs (x, Px, v, nu, S,
+        probs, s_post, Ps_post, cross): (its length, where the outputs start)."""
+        mix = 3 + 3 * d + 3 * d * d
+        return mix + n + n * n + 7 + d + 2 * d * d, mix
 
-    def step(self, head: list[Any], comps: list[tuple[float, np.ndarray, np.ndarray]],
-             u: float, y: float, has_y: bool) -> tuple[Any, ...]:
-        """One sample: (new comps, x, Px, zone, v, nu, S, probs, s_post, Ps_post, cross),
-        every array a view of one new buffer (nothing earlier is written to)."""
-        total, parts = self.layout(head[0], head[1])
+    def step(self, head: list[Any], nc: int, mix: np.ndarray, u: float, y: float,
+             has_y: bool) -> tuple[Any, ...]:
+        """One sample from the mixture block ``mix`` (``nc`` components): (new count, new
+        block, x, Px, zone, v, nu, S, probs, s_post, Ps_post, cross), every array a view of
+        one new buffer (``mix`` is only read)."""
+        d, n = head[0], head[1]
+        total, at = self.layout(d, n)
         buf = np.empty(total)
-        lw, mu, P, x, Px, res, probs, s_post, Ps_post, cross = [
-            buf[at:at + size].reshape(shape) for at, size, shape in parts]
         addr = buf.ctypes.data
-        for j, (lwj, mj, Pj) in enumerate(comps):
-            lw[j] = lwj
-            mu[j] = mj
-            P[j] = Pj
-        nc = ctypes.c_int(len(comps))
-        a = [addr + 8 * at for at, _, _ in parts]
-        zone = self._step(*head, ctypes.byref(nc), a[0], a[1], a[2], u, y, 1 if has_y else 0,
-                          *a[3:])
-        new = [(float(lw[j]), mu[j], P[j]) for j in range(nc.value)]
-        return (new, x, Px, int(zone), float(res[0]), float(res[1]), float(res[2]), probs,
-                s_post, Ps_post, cross)
+        zone = self._step(head[12], head[9], nc, mix.ctypes.data, addr, u, y,
+                          1 if has_y else 0, addr + 8 * at)
+        x = buf[at:at + n]
+        o = at + n
+        Px = buf[o:o + n * n].reshape(n, n)
+        o += n * n
+        v, nu, S, count = buf[o:o + 4].tolist()
+        probs = buf[o + 4:o + 7]
+        o += 7
+        s_post = buf[o:o + d]
+        Ps_post = buf[o + d:o + d + d * d].reshape(d, d)
+        cross = buf[o + d + d * d:].reshape(d, d)
+        return (int(count), buf[:at], x, Px, zone, v, nu, S, probs, s_post, Ps_post, cross)
 
-    def run(self, head: list[Any], comps: list[tuple[float, np.ndarray, np.ndarray]],
-            U: np.ndarray, Y: np.ndarray) -> tuple[Any, ...]:
-        """A sequence: (new comps, x, P, zone, v, nu, S, updated, probs, s_post, Ps_post,
-        cross), the per-sample arrays of shape (N, …)."""
+    def run(self, head: list[Any], nc: int, mix: np.ndarray, U: np.ndarray,
+            Y: np.ndarray) -> tuple[Any, ...]:
+        """A sequence from the mixture block ``mix`` (only read): (new count, new block, x,
+        P, zone, v, nu, S, updated, probs, s_post, Ps_post, cross), the per-sample arrays of
+        shape (N, …)."""
         d, n = head[0], head[1]
         N = U.shape[0]
-        lw = np.zeros(3)
-        mu = np.zeros((3, d))
-        P = np.zeros((3, d, d))
-        for j, (lwj, mj, Pj) in enumerate(comps):
-            lw[j], mu[j], P[j] = lwj, mj, Pj
+        new = np.array(mix, dtype=np.float64)
         U = np.ascontiguousarray(U, dtype=np.float64)
         Y = np.ascontiguousarray(Y, dtype=np.float64)
         out = [np.empty((N, n)), np.empty((N, n, n)), np.empty(N, dtype=np.int64), np.empty(N),
                np.empty(N), np.empty(N), np.empty(N, dtype=np.bool_), np.empty((N, 3))]
         post = [np.zeros(d), np.zeros((d, d)), np.zeros((d, d))]
-        nc = ctypes.c_int(len(comps))
-        self._run(*head, ctypes.byref(nc), *[a.ctypes.data for a in (lw, mu, P)], N,
+        count = ctypes.c_int(nc)
+        base = new.ctypes.data
+        self._run(*head[:12], ctypes.byref(count), base, base + 24, base + 24 * (1 + d), N,
                   U.ctypes.data, Y.ctypes.data, *[a.ctypes.data for a in (*out, *post)])
-        new = [(float(lw[j]), mu[j].copy(), P[j].copy()) for j in range(nc.value)]
-        return (new, *out, *post)
+        return (count.value, new, *out, *post)
 
 
 def kernel() -> Kernel | None:

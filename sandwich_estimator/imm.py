@@ -353,19 +353,42 @@ class IMMEstimator:
         keep, head = cimm.Kernel.constants(self.aug, self.Qa, self.R, self._forms, self._form0)
         return backend, head, keep
 
+    @property
+    def comps(self) -> list[tuple[float, np.ndarray, np.ndarray]]:
+        """The prior mixture for the next sample: (log weight, mean, covariance) per
+        component (at most 3).  With the C step it is kept as one block (:attr:`_mix`, never
+        written to once made), and these are views of it."""
+        if self._kernel is None:
+            return self._comps
+        from .cimm import Kernel
+
+        return Kernel.unpack(self.aug.dim, self._nc, self._mix)
+
+    @comps.setter
+    def comps(self, value: list[tuple[float, np.ndarray, np.ndarray]]) -> None:
+        if self._kernel is None:
+            self._comps = value
+            return
+        from .cimm import Kernel
+
+        self._nc, self._mix = len(value), Kernel.pack(self.aug.dim, value)
+
     def __getstate__(self) -> dict[str, Any]:
         """Pickled (to a pipeline's worker process) or deep-copied without the C step: its
         argument list holds this process's addresses, so the copy takes its own."""
         state = self.__dict__.copy()
-        for key in ('_kernel', '_head', '_keep'):
-            del state[key]
+        for key in ('_kernel', '_head', '_keep', '_nc', '_mix', '_comps'):
+            state.pop(key, None)
         state['_use_c'] = self._kernel is not None
+        state['_saved_comps'] = [(lw, mu.copy(), P.copy()) for lw, mu, P in self.comps]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         use_c = state.pop('_use_c')
+        comps = state.pop('_saved_comps')
         self.__dict__.update(state)
         self._kernel, self._head, self._keep = self._backend('auto' if use_c else 'python')
+        self.comps = comps
 
     @property
     def backend(self) -> str:
@@ -383,7 +406,7 @@ class IMMEstimator:
         mean[self.aug.iv] = self.v0
         cov = T @ self.P0 @ T.T
         cov[self.aug.iv, self.aug.iv] = self.P0_v
-        self.comps: list[tuple[float, np.ndarray, np.ndarray]] = [(0.0, mean, cov)]
+        self.comps = [(0.0, mean, cov)]
         self.zone_probabilities = np.array([0.0, 1.0, 0.0])
         self.k = 0
 
@@ -417,8 +440,9 @@ class IMMEstimator:
         if self._kernel is not None:
             yv = math.nan if y is None else float(y)
             has_y = math.isfinite(yv)                      # not _missing(y)
-            (self.comps, x, Px, zone, v_hat, nu, S, probs, self.s_post, self.P_s_post,
-             self.cross_cov) = self._kernel.step(self._head, self.comps, float(u), yv, has_y)
+            (self._nc, self._mix, x, Px, zone, v_hat, nu, S, probs, self.s_post,
+             self.P_s_post, self.cross_cov) = self._kernel.step(
+                self._head, self._nc, self._mix, float(u), yv, has_y)
             self.zone_probabilities = probs
             self.k += 1
             return StepResult(x, Px, zone, v_hat, nu, S, has_y)
@@ -529,8 +553,8 @@ class IMMEstimator:
         if u.shape != y.shape or u.ndim != 1:
             msg = f'run: expected u and y of the same shape (N,), found {u.shape} and {y.shape}'
             raise ValueError(msg)
-        (self.comps, x, P, zone, v, nu, S, upd, probs, self.s_post, self.P_s_post,
-         self.cross_cov) = self._kernel.run(self._head, self.comps, u, y)
+        (self._nc, self._mix, x, P, zone, v, nu, S, upd, probs, self.s_post, self.P_s_post,
+         self.cross_cov) = self._kernel.run(self._head, self._nc, self._mix, u, y)
         self.zone_probabilities = probs[-1].copy()
         self.k += len(u)
         return IMMRunResult(x=x, P=P, zone=zone, v=v, innovation=nu, innovation_var=S,

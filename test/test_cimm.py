@@ -159,7 +159,7 @@ def test_a_c_step_that_misses_the_numpy_step_is_rejected_once_built(
     class Off(cimm.Kernel):
         def run(self, *args: Any) -> tuple[Any, ...]:
             out = super().run(*args)
-            x = out[1]
+            x = out[2]                                    # (count, mixture, x, …)
             x[150, 0] += 1e-6 * float(np.max(np.abs(x)))      # one state of one sample
             return out
     monkeypatch.setattr(cimm, '_STATE', {})
