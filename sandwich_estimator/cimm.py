@@ -5,13 +5,16 @@ It computes what :meth:`IMMEstimator.step <sandwich_estimator.imm.IMMEstimator.s
 computes, in the same order of operations where numpy's order is plain (sums from the first
 term on), but it is not bit-identical to the numpy code: numpy's matrix products and
 vectorised ``exp`` round differently in the last place.  It is tested against the Python
-step to 1e-9 (relative, over whole runs of every test model; :func:`_self_check` runs a short
-one when the library is built and refuses a build that misses it).  The node and the offline
+step over whole runs of every test model (``test/test_cimm.py``): within 1e-9 relative once
+the first 50 samples are past; before, after P0 = 1e6 I, the problem itself is conditioned so
+that one ulp of one measurement moves the Python step by up to 5e-4.  :func:`_self_check`
+runs a short one when the library is built and refuses a build that misses
+:data:`CHECK_TOLERANCE`.  The node and the offline
 tools take the same backend on one machine, so what they publish agrees bit for bit; the
 Python step is the reference, and what runs without a compiler or with ``SANDWICH_NO_CC=1``.
 
-A whole-sequence run costs 7–11 µs per sample at the X axis's 6 augmented states (the numpy
-step 0.5–1 ms); one ``step`` call from Python, the mixture copied in and out, 25–45 µs.
+A whole-sequence run costs 6–10 µs per sample at the X axis's 6 augmented states (the numpy
+step 0.5–1 ms); one ``step`` call from Python 15–30 µs.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ the Bayesian limit within the particle filter's own Monte Carlo spread; where it
 zone p ≥ 0.9 that zone is right 93–100 % of the time.
 
 The step runs in C (:mod:`.cimm`, built with the system's compiler on first use) where a
-compiler is found: about 7–11 µs per sample in a whole-sequence ``run``, 25–45 µs per
+compiler is found: about 6–10 µs per sample in a whole-sequence ``run``, 15–30 µs per
 ``step`` call, against about 0.5 ms for the numpy step here, which stays the reference and the
 fallback (``backend='python'``).
 """
