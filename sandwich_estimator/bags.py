@@ -1362,10 +1362,12 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     if usize > MAX_CHUNK_BYTES:
         raise _Stop(f'the chunk at byte {at} declares {usize} uncompressed bytes, more '
                     f'than {MAX_CHUNK_BYTES}')
-    # the streaming decompressor, made only where the frame is streamed (≈ 0.1 MB)
+    # the streaming decompressor, made (and its module imported: backports.zstd's code is
+    # ≈ 0.3 MB) only where the frame is streamed
     make: Callable[[], Any] | None
     if compression == 'zstd':
-        make = _zstd_module().ZstdDecompressor
+        def make() -> Any:
+            return _zstd_module().ZstdDecompressor()
     elif compression == 'lz4':
         from lz4.frame import LZ4FrameDecompressor
         make = LZ4FrameDecompressor
