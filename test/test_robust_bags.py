@@ -570,7 +570,11 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
     'evaluated +0.5-1.0 and plotted +1.2, payload flips (2.1 MB) up to +2.1; memray puts the '
     'difference in peak allocations at 0.7-1.0 MB for estimate and 1.3-1.4 MB for evaluate '
     "and identify, the rest is the allocator; test_fastbag checks that estimate's does not "
-    'grow with the bag'))
+    'grow with the bag. Measured again (2026-12-15) after a walked chunk stopped importing '
+    'backports.zstd (0.8-0.9 MiB): in a fresh install, as in CI, under in four of four runs '
+    '(evaluate +0.2, estimate +1.2-1.3, replay +1.1-1.3 MiB); in the development venv '
+    'still over (evaluate +1.6-2.3, estimate +1.6-1.8): it moves with the heap the forking '
+    'parent holds'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
