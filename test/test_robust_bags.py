@@ -572,7 +572,8 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
     "and identify, the rest is the allocator; test_fastbag checks that estimate's does not "
     'grow with the bag. Measured again (2026-12-15) after a walked chunk stopped importing '
     'backports.zstd (0.8-0.9 MiB): in a fresh install, as in CI, under in four of four runs '
-    '(evaluate +0.2, estimate +1.2-1.3, replay +1.1-1.3 MiB); in the development venv '
+    'of this file alone (evaluate +0.2, estimate +1.2-1.3, replay +1.1-1.3 MiB), over in '
+    'the full suite of the final check; in the development venv '
     'still over (evaluate +1.6-2.3, estimate +1.6-1.8): it moves with the heap the forking '
     'parent holds'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
