@@ -570,12 +570,8 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
     'evaluated +0.5-1.0 and plotted +1.2, payload flips (2.1 MB) up to +2.1; memray puts the '
     'difference in peak allocations at 0.7-1.0 MB for estimate and 1.3-1.4 MB for evaluate '
     "and identify, the rest is the allocator; test_fastbag checks that estimate's does not "
-    'grow with the bag. Measured again (2026-12-15) after a walked chunk stopped importing '
-    'backports.zstd (0.8-0.9 MiB): in a fresh install, as in CI, under in four of four runs '
-    'of this file alone (evaluate +0.2, estimate +1.2-1.3, replay +1.1-1.3 MiB), over in '
-    'the full suite of the final check; in the development venv '
-    'still over (evaluate +1.6-2.3, estimate +1.6-1.8): it moves with the heap the forking '
-    'parent holds'))
+    'grow with the bag. Measured again (2026-12-15) in a fresh install, as in CI: over in '
+    '8 of 8 runs of this file (evaluate +1.6-2.3, estimate +1.7-2.1 MiB)'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
