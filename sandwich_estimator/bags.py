@@ -357,7 +357,7 @@ def _check_path(path: Path) -> None:
     aliases and is shallow; each of its ``relative_file_paths`` must name a regular file
     in the bag directory (no absolute path, no ``..``, no link leading out of it); each
     MCAP file must start with the MCAP magic and end with a footer, else it is refused as
-    truncated with the byte offset where its records break and what is readable before
+    truncated with the byte offset where its records break and what lies whole before
     it (:func:`scan_mcap`; :func:`recover_bag` writes that into a new bag).
     """
     if not path.exists():
@@ -496,7 +496,7 @@ def _check_storage_file(file: Path, bag: Path) -> None:
         msg = f'{where}: not an MCAP file ({st.st_size} bytes; {what})'
         raise BagError(msg)
     if tail[:9] != _FOOTER_HEAD or tail[-8:] != MCAP_MAGIC:
-        scan = scan_mcap(file)
+        scan = scan_mcap(file, check=False)     # nothing decompressed: memory of a record
         msg = scan.refusal(bag)
         raise BagError(msg)
 
@@ -1290,10 +1290,18 @@ class McapScan:
     messages: int           #: messages in them and outside chunks
     good_end: int           #: the byte after the last record read whole
     problem: str | None     #: why the reading stopped before the footer (None: complete)
+    #: whether the chunks were decompressed and checked; if not (``check=False``), they
+    #: are the chunk records found whole and ``messages`` those their message indexes list
+    checked: bool = True
 
     def refusal(self, bag: Path) -> str:
         """The one-line error for a file that is not complete (see :func:`_check_path`)."""
         recover = f'sandwich recover {bag}'
+        if not self.checked:
+            return (f'{_file_name(self.path, bag)}: incomplete MCAP file (no valid footer), '
+                    f'not read: {self.problem}; before byte {self.good_end} of {self.size}: '
+                    f'{self.chunks} whole chunk records, {self.messages} messages in their '
+                    f'indexes (`{recover}` checks them and writes them into a new bag)')
         return (f'{_file_name(self.path, bag)}: incomplete MCAP file (no valid footer), not read: '
                 f'{self.problem}; readable before byte {self.good_end} of {self.size}: '
                 f'{self.chunks} complete chunks, {self.messages} messages '
@@ -1341,14 +1349,11 @@ def _whole_frame(f: Any, csize: int, usize: int, at: int) -> memoryview | None:
                     f'{str(err) or type(err).__name__})') from err
 
 
-def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[tuple[int, bytes]]]:
-    """Walk the Chunk record of ``length`` bytes at file offset ``at`` (``f`` positioned
-    after its 9-byte head), decompressing a piece at a time: its message count and, with
-    ``keep``, its inner records ``(opcode, body)``.  :class:`_Stop` unless it decompresses
-    to exactly its declared size (and CRC, if any) and its records tile it.  Memory is a
-    piece and one record (plus the records kept); for a zstd frame whose window is the
-    chunk itself (rosbag2's and rosbags' chunks), where streaming would hold a window as
-    large as the chunk, it is decompressed in one call (:func:`_whole_frame`): the chunk."""
+def _chunk_header(f: Any, at: int, length: int) -> tuple[int, int, str, int]:
+    """A Chunk record's header (``f`` after the record's 9-byte head, left at its
+    compressed data): (uncompressed size, CRC, compression, compressed size); :class:`_Stop`
+    where its lengths do not add up, its compression is unknown or it declares more than
+    :data:`MAX_CHUNK_BYTES`."""
     if length < 40:
         raise _Stop(f'the chunk record at byte {at} is too short ({length} bytes)')
     head = f.read(32)
@@ -1362,6 +1367,31 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     if usize > MAX_CHUNK_BYTES:
         raise _Stop(f'the chunk at byte {at} declares {usize} uncompressed bytes, more '
                     f'than {MAX_CHUNK_BYTES}')
+    if compression not in ('zstd', 'lz4', ''):
+        raise _Stop(f'the chunk at byte {at} has an unknown compression {compression!r}')
+    return usize, crc, compression, csize
+
+
+def _index_entries(body: bytes, at: int) -> int:
+    """How many messages a Message Index record lists (channel id, then an array of
+    (log time, offset) pairs); :class:`_Stop` where its lengths do not add up."""
+    if len(body) < 6:
+        raise _Stop(f'the message index record at byte {at} is damaged')
+    (size,) = struct.unpack_from('<I', body, 2)
+    if 6 + size != len(body) or size % 16:
+        raise _Stop(f'the message index record at byte {at} is damaged')
+    return size // 16
+
+
+def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[tuple[int, bytes]]]:
+    """Walk the Chunk record of ``length`` bytes at file offset ``at`` (``f`` positioned
+    after its 9-byte head), decompressing a piece at a time: its message count and, with
+    ``keep``, its inner records ``(opcode, body)``.  :class:`_Stop` unless it decompresses
+    to exactly its declared size (and CRC, if any) and its records tile it.  Memory is a
+    piece and one record (plus the records kept); for a zstd frame whose window is the
+    chunk itself (rosbag2's and rosbags' chunks), where streaming would hold a window as
+    large as the chunk, it is decompressed in one call (:func:`_whole_frame`): the chunk."""
+    usize, crc, compression, csize = _chunk_header(f, at, length)
     # the streaming decompressor, made (and its module imported: backports.zstd's code is
     # ≈ 0.3 MB) only where the frame is streamed
     make: Callable[[], Any] | None
@@ -1443,8 +1473,14 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     return messages, kept
 
 
-def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = None) -> McapScan:
+def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = None, *,
+              check: bool = True) -> McapScan:
     """Read an MCAP file's records in order from the start, without its index or summary.
+
+    ``check=False`` (a refusal's summary, :func:`_check_path`) decompresses nothing: a chunk
+    counts where its record is whole and its header adds up, and the messages are those its
+    Message Index records list.  Memory is then a few records, whatever the chunks hold
+    (a 1 MiB chunk of a 0.25 MB file would otherwise need its megabyte).
 
     Reading stops at the footer, or at the first record that is cut short or damaged (a
     chunk that does not decompress to its declared size, fails its CRC or whose inner
@@ -1483,8 +1519,19 @@ def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = Non
                         raise _Stop(f'the footer at byte {at} is damaged')
                     good, complete = size, True
                     break
+                unchecked = not check and visit is None
+                if op == 0x07 and unchecked:      # a message index: what its chunk holds
+                    messages += _index_entries(f.read(length), at)
+                    good = at + 9 + length
+                    continue
                 if op not in (0x03, 0x04, 0x05, 0x06):
                     f.seek(length, 1)             # indexes, summary, attachments: not needed
+                    good = at + 9 + length
+                    continue
+                if op == 0x06 and unchecked:
+                    _usize, _crc, _comp, csize = _chunk_header(f, at, length)
+                    f.seek(csize, 1)
+                    chunks += 1
                     good = at + 9 + length
                     continue
                 if op == 0x06:
@@ -1502,7 +1549,8 @@ def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = Non
                 good = at + 9 + length
         except _Stop as stop:
             problem = str(stop)
-    return McapScan(path, size, complete, chunks, messages, good, problem)
+    return McapScan(path, size, complete, chunks, messages, good, problem,
+                    checked=check or visit is not None)
 
 
 #: custom_data key of a recovered bag: what was read and where reading stopped

@@ -2,7 +2,7 @@
 
 The reading commands refuse an MCAP file without a valid footer (a recording killed
 before it finished, a copy cut short), naming the file, the byte where its records break
-and what is readable before it; this command is the documented way to use that part:
+and what lies whole before it; this command is the documented way to use that part:
 :func:`sandwich_estimator.bags.recover_bag` reads the records from the start up to the
 first one cut short or damaged and writes every message of the whole chunks before it
 into a new bag (metadata.yaml, summary, index), atomically.  Nothing is guessed or

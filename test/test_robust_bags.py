@@ -17,7 +17,7 @@ directory that is not a bag; an .mcap file given directly (good: read; cut short
 refused); an estimate bag cut short or with flipped bytes.
 
 Policy checked: a bag cut short is refused (exit 2, one ``ERROR: <file>: …`` line naming
-the file, the byte where its records break and what is readable before it, pointing at
+the file, the byte where its records break and what lies whole before it, pointing at
 ``sandwich recover``); whatever a flipped byte does, the result is that kind of refusal or
 a run whose outputs are all finite; never a traceback, a partial output bag, a file
 opened outside the inputs; each under 30 s and under 2× the input's size in memory above
@@ -107,8 +107,9 @@ def _cases(tmp: Path, good: Path) -> dict[str, tuple[Path, str]]:
     data = next(good.glob('*.mcap')).read_bytes()
     meta = (good / 'metadata.yaml').read_text()
     cases: dict[str, tuple[Path, str]] = {}
-    incomplete = (r'incomplete MCAP file \(no valid footer\), not read: .*; readable before '
-                  r'byte \d+ of \d+: \d+ complete chunks, \d+ messages \(`sandwich recover ')
+    incomplete = (r'incomplete MCAP file \(no valid footer\), not read: .*; before byte \d+ '
+                  r'of \d+: \d+ whole chunk records, \d+ messages in their indexes '
+                  r'\(`sandwich recover \S+` checks them ')
     for name, cut in _cut_points(data).items():
         want = r'not an MCAP file \(4 bytes; cut short inside the MCAP magic\)' \
             if name == 'cut_in_magic' else incomplete
@@ -457,19 +458,29 @@ def test_a_broken_bag_is_refused_with_one_line_naming_the_file(results, job: str
 def test_a_cut_bag_says_where_its_records_break_and_what_is_readable(results) -> None:
     import re
 
+    """The refusal decompresses nothing (its memory is a record's, whatever the chunks
+    hold): it counts the chunk records found whole and the messages their indexes list.
+    Where those indexes are whole, that is what decompressing every chunk finds."""
     for name in ('cut_in_first_chunk', 'cut_after_first_chunk', 'cut_in_last_chunk',
                  'cut_before_data_end'):
         line = results[f'{name}/estimate']['stderr'].strip()
-        m = re.search(r'readable before byte (\d+) of (\d+): (\d+) complete chunks, (\d+) messages', line)
+        m = re.search(r'before byte (\d+) of (\d+): (\d+) whole chunk records, (\d+) messages '
+                      r'in their indexes', line)
         assert m, line
         good_end, size, chunks, messages = map(int, m.groups())
-        data = next(results[f'{name}/estimate']['case'].glob('*.mcap')).read_bytes()
-        assert size == len(data) and good_end <= size
-        scan = bags.scan_mcap(next(results[f'{name}/estimate']['case'].glob('*.mcap')))
+        mcap = next(results[f'{name}/estimate']['case'].glob('*.mcap'))
+        assert size == mcap.stat().st_size and good_end <= size
+        scan = bags.scan_mcap(mcap, check=False)
+        assert not scan.checked
         assert (scan.good_end, scan.chunks, scan.messages) == (good_end, chunks, messages)
+        full = bags.scan_mcap(mcap)                     # every chunk decompressed, checked
+        assert full.checked and (full.good_end, full.chunks) == (good_end, chunks)
+        if name in ('cut_in_last_chunk', 'cut_before_data_end'):   # their indexes whole
+            assert full.messages == messages > 0
     first = results['cut_after_first_chunk/estimate']['stderr']
-    assert ': 1 complete chunks, ' in first and 'the file ends at byte' in first
-    assert ': 0 complete chunks, 0 messages' in results['cut_in_first_chunk/estimate']['stderr']
+    assert ': 1 whole chunk records, 0 messages in their indexes' in first   # none follows
+    assert 'the file ends at byte' in first
+    assert ': 0 whole chunk records, 0 messages' in results['cut_in_first_chunk/estimate']['stderr']
     before_end = bags.scan_mcap(next(results['cut_before_data_end/estimate']['case'].glob('*.mcap')))
     assert before_end.messages == 4 * SAMPLES                   # every message, no summary
 
