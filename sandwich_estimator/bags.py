@@ -1392,8 +1392,8 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     chunk itself (rosbag2's and rosbags' chunks), where streaming would hold a window as
     large as the chunk, it is decompressed in one call (:func:`_whole_frame`): the chunk."""
     usize, crc, compression, csize = _chunk_header(f, at, length)
-    # the streaming decompressor, made (and its module imported: backports.zstd's code is
-    # ≈ 0.3 MB) only where the frame is streamed
+    # the streaming decompressor, made (and its module imported) only where the frame is
+    # streamed
     make: Callable[[], Any] | None
     if compression == 'zstd':
         def make() -> Any:
@@ -1401,10 +1401,8 @@ def _chunk_records(f: Any, at: int, length: int, keep: bool) -> tuple[int, list[
     elif compression == 'lz4':
         from lz4.frame import LZ4FrameDecompressor
         make = LZ4FrameDecompressor
-    elif compression == '':
+    else:                           # '': _chunk_header refuses any other compression
         make = None
-    else:
-        raise _Stop(f'the chunk at byte {at} has an unknown compression {compression!r}')
     left = csize
     produced = 0
     check = 0
