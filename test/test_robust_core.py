@@ -258,7 +258,6 @@ def test_ten_seconds_of_silence_then_data_again(max_fill: int) -> None:
     before, silent, after = 3000, 500, 1000
     N = before + silent + after
     m, sim = _xaxis(N)
-    n1 = m.n1
     pipe = EstimationPipeline(m, PipelineConfig(max_fill=max_fill))
     T = pipe.period_ns
     est = pipe.estimator
@@ -281,29 +280,42 @@ def test_ten_seconds_of_silence_then_data_again(max_fill: int) -> None:
         if k == before + silent:
             start_P = est.P                                # the prior when the silence began
         outs.append(pipe.process(T0 + int(k) * T, float(sim.u[k]), float(vel[k])))
+    _check_silence(pipe, m, sim, ks, outs, fill_P, before, silent)
+    if fill_P:
+        grown = np.trace(fill_P[-1]) / np.trace(start_P)
+        assert grown > 2.0, grown
+        assert max(np.trace(P) for P in fill_P) < 1.0
+
+
+def _check_silence(pipe: EstimationPipeline, m, sim, ks: np.ndarray, outs: list,
+                   fill_P: list[np.ndarray], before: int, silent: int) -> None:
+    """What the two silence tests share: the counts of the policy (filled within
+    ``max_fill``, else re-initialised), every prior of the fill finite, symmetric and
+    positive definite, back within 2× the steady L2 error inside 100 samples, and 100
+    samples after the data resume the estimates of a run of the same filter without the gap
+    (to 1e-9 of their scale)."""
     x, _ = _stack(outs)
     assert np.all(np.isfinite(x))
-    if max_fill >= silent:
+    if pipe.config.max_fill >= silent:
         assert (pipe.gaps, pipe.lost, pipe.resets) == (1, silent, 0)
         assert len(fill_P) == silent
         for P in fill_P:
             assert np.all(np.isfinite(P))
             np.testing.assert_array_equal(P, P.T)
             np.linalg.cholesky(P)                          # positive definite
-        grown = np.trace(fill_P[-1]) / np.trace(start_P)
-        assert grown > 2.0, grown
-        assert max(np.trace(P) for P in fill_P) < 1.0
     else:
         assert (pipe.gaps, pipe.lost, pipe.resets) == (1, 0, 1)
         assert fill_P == []
-    e = _l2_err(x, sim.x[ks], n1)
+    e = _l2_err(x, sim.x[ks], m.n1)
     steady = float(np.sqrt(np.mean(e[500:before] ** 2)))
-    post = e[before:]
-    rolling = np.sqrt(np.convolve(post ** 2, np.ones(10) / 10, mode='valid'))
+    rolling = np.sqrt(np.convolve(e[before:] ** 2, np.ones(10) / 10, mode='valid'))
     back = int(np.argmax(rolling <= 2.0 * steady))
+    print(f'{pipe.config.filter}, max_fill {pipe.config.max_fill}: back within 2x the '
+          f'steady L2 error after {back + 10} samples')
     assert rolling[back] <= 2.0 * steady and back + 10 <= 100, back
-    clean = EstimationPipeline(m)
-    xc, _ = _stack(_feed(clean, T0 + np.arange(N) * T, sim.u, vel))
+    clean = EstimationPipeline(m, PipelineConfig(filter=pipe.config.filter))
+    stamps = T0 + np.arange(len(ks) + silent) * pipe.period_ns
+    xc, _ = _stack(_feed(clean, stamps, sim.u, sim.y / m.velocity_scale))
     np.testing.assert_allclose(x[before + 100:], xc[before + silent + 100:], rtol=0,
                                atol=1e-9 * float(np.max(np.abs(xc))))
 
@@ -318,7 +330,6 @@ def test_ten_seconds_of_silence_then_data_again_for_the_imm(max_fill: int) -> No
     before, silent, after = 3000, 500, 1000
     N = before + silent + after
     m, sim = _xaxis(N)
-    n1 = m.n1
     pipe = EstimationPipeline(m, PipelineConfig(filter='imm', max_fill=max_fill))
     T = pipe.period_ns
     est = pipe.estimator
@@ -334,31 +345,9 @@ def test_ten_seconds_of_silence_then_data_again_for_the_imm(max_fill: int) -> No
     ks = np.r_[0:before, before + silent:N]
     vel = sim.y / m.velocity_scale
     outs = [pipe.process(T0 + int(k) * T, float(sim.u[k]), float(vel[k])) for k in ks]
-    x, _ = _stack(outs)
-    assert np.all(np.isfinite(x))
-    if max_fill >= silent:
-        assert (pipe.gaps, pipe.lost, pipe.resets) == (1, silent, 0)
-        assert len(fill_P) == silent
-        for P in fill_P:
-            assert np.all(np.isfinite(P))
-            np.testing.assert_array_equal(P, P.T)
-            np.linalg.cholesky(P)                          # positive definite
+    _check_silence(pipe, m, sim, ks, outs, fill_P, before, silent)
+    if fill_P:
         assert np.trace(fill_P[-1]) > 2.0 * np.trace(fill_P[0])
-    else:
-        assert (pipe.gaps, pipe.lost, pipe.resets) == (1, 0, 1)
-        assert fill_P == []
-    e = _l2_err(x, sim.x[ks], n1)
-    steady = float(np.sqrt(np.mean(e[500:before] ** 2)))
-    rolling = np.sqrt(np.convolve(e[before:] ** 2, np.ones(10) / 10, mode='valid'))
-    back = int(np.argmax(rolling <= 2.0 * steady))
-    print(f'imm, max_fill {max_fill}: back within 2x the steady L2 error after {back + 10} '
-          f'samples; trace of the prior {np.trace(fill_P[0]) if fill_P else 0:.3g} -> '
-          f'{np.trace(fill_P[-1]) if fill_P else 0:.3g}')
-    assert rolling[back] <= 2.0 * steady and back + 10 <= 100, back
-    clean = EstimationPipeline(m, PipelineConfig(filter='imm'))
-    xc, _ = _stack(_feed(clean, T0 + np.arange(N) * T, sim.u, vel))
-    np.testing.assert_allclose(x[before + 100:], xc[before + silent + 100:], rtol=0,
-                               atol=1e-9 * float(np.max(np.abs(xc))))
 
 
 # --------------------------------------------------------------------------- item 6
