@@ -42,6 +42,7 @@ zone, no innovation: those are the filter's), one per online estimate and stampe
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -748,7 +749,7 @@ class JointStats:
         return self.samples
 
 
-class _FastReadUnsupported(Exception):  # noqa: N818 - a signal, not an error
+class _FastReadUnsupported(Exception):  # a signal, not an error
     """The fast MCAP reader cannot vouch for this bag; the rosbags reader takes it."""
 
 
@@ -1097,7 +1098,7 @@ def _check_sequential(chunks: list[Any]) -> list[Any]:
     """``chunks`` in rosbags' order (:func:`_chunk_order`); :class:`_FastReadUnsupported`
     if any two overlap in time (rosbags then merges their messages)."""
     chunks = sorted(chunks, key=_chunk_order)
-    for a, b in zip(chunks, chunks[1:]):
+    for a, b in itertools.pairwise(chunks):
         if not (a.message_end_time < b.message_start_time or (
                 a.message_end_time == b.message_start_time
                 and a.chunk_start_offset < b.chunk_start_offset)):
@@ -1241,7 +1242,7 @@ def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]],
         plain = _decompress(data, compression, usize)
     except _FastReadUnsupported:
         raise
-    except Exception as err:  # noqa: BLE001 - whatever the decompressor raises
+    except Exception as err:                  # whatever the decompressor raises
         raise _FastReadUnsupported(str(err)) from err
     if len(plain) != usize or (crc and zlib.crc32(plain) != crc):
         raise _FastReadUnsupported('chunk size or checksum')

@@ -140,7 +140,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     c = results[4]
     print(f'time per step on {c.model} (µs, whole-sequence run, this machine): '
           + ', '.join(f'{n} {c.us_per_step[n]:.3g}' for n in names))
-    print(f'L2 RMS of the oracle per row: '
+    print('L2 RMS of the oracle per row: '
           + ', '.join(f'{c.model} {l2_rms(c.rmse["oracle"], c.n1):.4g}' for c in results))
     return 0
 

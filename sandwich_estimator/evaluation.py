@@ -7,12 +7,11 @@ oracle's.
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
-
-import math
-import time
 
 import numpy as np
 

@@ -19,9 +19,16 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from .errors import ConfigError
 from . import fast
-from .filters import ESTIMATORS, Estimator, FilterConfig, StepResult, SwitchedKalmanFilter, make_estimator
+from .errors import ConfigError
+from .filters import (
+    ESTIMATORS,
+    Estimator,
+    FilterConfig,
+    StepResult,
+    SwitchedKalmanFilter,
+    make_estimator,
+)
 from .model import SandwichModel
 
 #: reasons a sample is not used as it came (keys of :attr:`EstimationPipeline.rejected`)

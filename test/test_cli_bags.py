@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from _cli import run
 
 from sandwich_estimator import bags, cli, cli_bags
-from _cli import run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / 'bags'

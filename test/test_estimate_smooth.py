@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from _cli import run
 from test_fastbag import all_messages, metadata
 from test_robust_core import _nis_figures
 
@@ -27,7 +28,6 @@ from sandwich_estimator.model import load_model
 from sandwich_estimator.particle import ParticleConfig
 from sandwich_estimator.pipeline import EstimationPipeline, PipelineConfig
 from sandwich_estimator.smoother import SMOOTHABLE, Trace, smooth
-from _cli import run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / 'bags'

@@ -22,7 +22,11 @@ import yaml
 from sandwich_estimator import bags, cdr, cloop, fast
 from sandwich_estimator.filters import FilterConfig
 from sandwich_estimator.model import load_model
-from sandwich_estimator.pipeline import BATCH_REJECTED, EstimationPipeline, PipelineConfig
+from sandwich_estimator.pipeline import (
+    BATCH_REJECTED,
+    EstimationPipeline,
+    PipelineConfig,
+)
 
 T_NS = 20_000_000
 BASE = bags.BASE_STAMP_NS
@@ -79,8 +83,8 @@ def all_messages(path: Path) -> list[tuple[str, int, bytes]]:
         mc = [(ch.topic, m.log_time, bytes(m.data))
               for _, ch, m in reader.iter_messages(log_time_order=True)]
     with open(files[0], 'rb') as f:                    # and read as a stream, no index
-        from mcap.stream_reader import StreamReader
         from mcap.records import Channel, Message
+        from mcap.stream_reader import StreamReader
         chans: dict[int, str] = {}
         streamed = []
         for rec in StreamReader(f).records:
@@ -309,7 +313,7 @@ def test_mcap_files_of_other_writers_read_as_the_reference(tmp_path: Path, kind:
         reference_read(path)
     except bags.BagError:
         pytest.skip('rosbags itself cannot read it')
-    rows, _, total = reference_read(path)
+    _, _, total = reference_read(path)
     if total == 0:                            # rosbags reads no message of it: nor do we
         with pytest.raises(bags.BagError, match='has no messages'):
             bags.read_joint_states(path)
@@ -627,7 +631,7 @@ def test_estimate_writes_the_reference_messages_for_dirty_input(tmp_path: Path) 
     stamps, u, v = _dirty_samples(2500, seed=5)
     src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(2500))
     with np.errstate(all='ignore'):
-        got, ref = _estimate_both(src, tmp_path, 'dirty',
+        _, ref = _estimate_both(src, tmp_path, 'dirty',
                                   filters=['mkf_paper', 'mkf', 'kf', 'mkf_aug'],
                                   diagnostics_period=0.7)
     pipe = ref.pipelines['mkf']

@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
+from _cli import run
 
 import sandwich_estimator
 from sandwich_estimator import bags
@@ -42,7 +43,6 @@ from sandwich_estimator.identify import (
 )
 from sandwich_estimator.model import backlash_step, excitation_input, load_model
 from sandwich_estimator.plant import simulate, simulate_noise_free
-from _cli import run
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / 'bags'

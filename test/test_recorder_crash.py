@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from _cli import run
 from sensor_msgs.msg import JointState
 
 from sandwich_estimator import bags
@@ -31,7 +32,6 @@ from sandwich_estimator.testing.harness import (
     python_module_cmd,
     reliable_qos,
 )
-from _cli import run
 
 pytestmark = pytest.mark.ros
 

@@ -26,10 +26,13 @@ from sandwich_estimator import bags
 from sandwich_estimator.evaluation import l2_rms
 from sandwich_estimator.filters import FilterConfig, make_estimator
 from sandwich_estimator.model import excitation_input, load_model
-from sandwich_estimator.pipeline import EstimationPipeline, PipelineConfig
+from sandwich_estimator.pipeline import (
+    RESTART_CONFIRM,
+    EstimationPipeline,
+    PipelineConfig,
+)
 from sandwich_estimator.plant import Simulation, simulate
 from sandwich_estimator.ros import conversions as conv
-from sandwich_estimator.pipeline import RESTART_CONFIRM
 from sandwich_estimator.ros.estimator_node import EstimatorNode
 from sandwich_estimator.ros.replay_node import ReplayNode
 from sandwich_estimator.testing.harness import (

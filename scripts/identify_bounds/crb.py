@@ -33,6 +33,7 @@ For each row (records exactly as the shipped bags / test_identify build them, ro
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -42,14 +43,22 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rows import ROWS, build_row  # noqa: E402
+from rows import ROWS, build_row
 
-from sandwich_estimator.filters import FilterConfig, SwitchedKalmanFilter  # noqa: E402
-from sandwich_estimator.identify import (  # noqa: E402
-    backlash_run, SandwichParams, _pack, _unpack, compare_with_truth, estimate_noise, mkf_l2_rmse,
-    normalise, respond)
-from sandwich_estimator.model import backlash_step  # noqa: E402
-from sandwich_estimator.plant import Plant  # noqa: E402
+from sandwich_estimator.filters import FilterConfig, SwitchedKalmanFilter
+from sandwich_estimator.identify import (
+    SandwichParams,
+    _pack,
+    _unpack,
+    backlash_run,
+    compare_with_truth,
+    estimate_noise,
+    mkf_l2_rmse,
+    normalise,
+    respond,
+)
+from sandwich_estimator.model import backlash_step
+from sandwich_estimator.plant import Plant
 
 WARM = 50          # innovation samples dropped (P0 = 1e6 transient), as identify.WARMUP
 BURN = 200         # compare_with_truth's burn-in
@@ -146,7 +155,7 @@ def analyse(name: str, draws: int, seed: int = 0, quick: bool = False) -> dict:
     # sanity: _unpack(_pack) and respond reproduce the noise-free truth
     y_nf = respond(p0, ut).y
     # ---------------- OE information
-    f_oe = lambda th: respond(_unpack(th, n1, n2), ut).y  # noqa: E731
+    f_oe = lambda th: respond(_unpack(th, n1, n2), ut).y
     J = central_jac(f_oe, th0, 1e-6)
     J2 = central_jac(f_oe, th0, 1e-5)
     F = {'OE': J.T @ J / R}
@@ -157,7 +166,7 @@ def analyse(name: str, draws: int, seed: int = 0, quick: bool = False) -> dict:
     y_chk = sim_w(nz.model, ut, Wn[:n]) + r[:n]
     out['genie_reproduces_record'] = float(np.max(np.abs(y_chk - yt)))
     if not quick:
-        f_g = lambda th: sim_w(model_of(th, n1, n2, nz), ut, Wn[:n])  # noqa: E731
+        f_g = lambda th: sim_w(model_of(th, n1, n2, nz), ut, Wn[:n])
         Jg = central_jac(f_g, th0, 1e-6)
         F['GENIE'] = Jg.T @ Jg / R
     # ---------------- genie-L1: the L1 process noise known, the rest the exact likelihood
@@ -215,7 +224,6 @@ def analyse(name: str, draws: int, seed: int = 0, quick: bool = False) -> dict:
     cfg = FilterConfig(x0=np.zeros(truth.n), P0=1e6)
 
     Q11 = nz.model.Q.copy()
-    n_ = truth.n
 
     def noise_of(s3):
         """Q' with its L1 block times e^s1 and its L2 block times e^s2, R times e^sr."""
@@ -310,7 +318,7 @@ def analyse(name: str, draws: int, seed: int = 0, quick: bool = False) -> dict:
         for side in (+1, -1):
             pts = [(0.0, 1.0)] + sorted([(abs(d), r) for t, d, r in scan if t * side > 0])
             hit = math.inf
-            for (d0, r0), (d1, r1) in zip(pts, pts[1:]):
+            for (d0, r0), (d1, r1) in itertools.pairwise(pts):
                 if r1 >= 1.2 > r0:
                     hit = d0 + (1.2 - r0) * (d1 - d0) / (r1 - r0)
                     break

@@ -1,11 +1,13 @@
 """The issue-8 rows: the records exactly as the shipped bags (bags.SCENARIOS, plant.simulate
 seed 0 over model.excitation_input) and as test/test_identify.py::_further builds them."""
-from typing import NamedTuple, Any
 from pathlib import Path
+from typing import Any, NamedTuple
+
 import numpy as np
+
 import sandwich_estimator
 from sandwich_estimator import bags
-from sandwich_estimator.model import load_model, excitation_input
+from sandwich_estimator.model import excitation_input, load_model
 from sandwich_estimator.plant import simulate
 
 MODELS = Path(sandwich_estimator.__file__).resolve().parent / 'models'
