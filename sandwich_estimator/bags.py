@@ -2288,8 +2288,8 @@ class BagWriter:
         assert self._writer is not None and self.bulk, 'BagWriter not open in bulk mode'
         for topic, (logs, _) in index.items():
             self.counts[topic] += int(logs.size)
-        self._writer.write_chunk(data, {self._conns[t].id: v for t, v in index.items()},
-                                 more=more)
+        bulk: Any = self._writer                  # a _bulk_writer_class() instance
+        bulk.write_chunk(data, {self._conns[t].id: v for t, v in index.items()}, more=more)
 
     def close(self) -> Path:
         """Finish the bag and move it into place; returns its path."""
@@ -2672,7 +2672,8 @@ def _bulk_writer_class() -> type:
                     self.counts[cid] += int(logs.size)
                     self.min_timestamp = min(int(logs.min()), self.min_timestamp)
                     self.max_timestamp = max(int(logs.max()), self.max_timestamp)
-            self.storage.write_chunk(data, index, more=more)
+            storage: Any = self.storage         # a _BulkMcap (STORAGE_PLUGINS)
+            storage.write_chunk(data, index, more=more)
 
     return BulkWriter
 

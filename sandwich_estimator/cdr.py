@@ -281,14 +281,15 @@ class JointStateParser:
         if key in self._templates:
             return self._templates[key]
         tpl = self._layout_template(lay, _ranges(~var), np.array(row, dtype=np.uint8))
+        kept: _Template | None = tpl
         if self.defer:
             self._unverified.append((lay, data, tpl))
         elif not self._agrees(lay, data, tpl):
-            tpl = None
+            kept = None
         if len(self._templates) > 256:
             self._templates.clear()
-        self._templates[key] = tpl
-        return tpl
+        self._templates[key] = kept
+        return kept
 
     def verify(self) -> bool:
         """Whether the fallback reads every deferred template as the strict parse did."""
@@ -337,7 +338,7 @@ class JointStateParser:
 
     def parse(self, buf: np.ndarray, starts: np.ndarray, lengths: np.ndarray) -> JointParse:
         """Payloads ``buf[starts[i]:starts[i] + lengths[i]]`` (buf: 1-D uint8), in order."""
-        n = starts.shape[0]
+        n = int(starts.shape[0])
         reason = np.zeros(n, dtype=np.int8)
         stamp = np.zeros(n, dtype=np.int64)
         u = np.full(n, np.nan)

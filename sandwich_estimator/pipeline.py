@@ -176,7 +176,8 @@ class Batch(NamedTuple):
     the block (samples that return None have no row).
     """
 
-    index: np.ndarray           #: (m,) int64 positions in the block
+    #: (m,) int64 positions in the block (the field shadows ``tuple.index``)
+    index: np.ndarray  # type: ignore[assignment]
     stamp_ns: np.ndarray        #: (m,) int64
     x: np.ndarray               #: (m, n) x̂[k|k]
     P: np.ndarray               #: (m, n, n) P[k|k]
