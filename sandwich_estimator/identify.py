@@ -26,6 +26,10 @@ Levenberg–Marquardt with L2 solved exactly at every step (:func:`refine_projec
 projection). The criterion is not convex: :func:`search` starts from a grid of L1 pole
 radii and backlash widths and, from the best, tries rescalings along the gain-split
 direction (o, D1, D2 and so v scaled together, which B22[0] = 1 determines least well).
+Where the search still runs away along that direction (L2's numerator past
+:data:`DEGENERATE_SPLIT`, ô ≈ 0), :func:`split_profile` holds L1's DC gain at a grid of
+values and keeps the lowest criterion, with a warning giving the band of gains it cannot
+tell apart.
 
 **Noise.** The equation error is the maximum-likelihood criterion when the noise enters
 L2 (process noise, the output noise coloured by L2's poles). When the output noise is
@@ -520,7 +524,7 @@ def _l2_least_squares(y: np.ndarray, v: np.ndarray, n2: int, mask: np.ndarray,
 
 def refine_projected(p: SandwichParams, u: np.ndarray, y: np.ndarray, *,
                      noise: int | np.ndarray = 0, warmup: int = WARMUP, max_iter: int = 100,
-                     tol: float = 1e-8) -> Fit:
+                     tol: float = 1e-8, gain: float | None = None) -> Fit:
     """Minimise Σ_(k≥warmup) ε² of the key-term prediction error
 
         ε = (A2(q) y − B2(q) v̂(θ1)) / Cn(q),   θ1 = (a1, b1, ln m2, ln D1, ln D2)
@@ -531,9 +535,24 @@ def refine_projected(p: SandwichParams, u: np.ndarray, y: np.ndarray, *,
     Kaufman's Jacobian J = P⊥ ∂ε/∂(θ1, c), P⊥ = I − Φ Φ⁺ (Φ the filtered L2 regressors).
     ``noise``: the order of Cn (0: plain equation error) or its starting coefficients.
     Steps making A1 or Cn unstable, or raising the cost, are refused (λ grows).
+    ``gain``: L1's DC gain B1(1)/A1(1) held at this value (b11 = gain·A1(1) − Σ_(j≥2) b1j
+    follows the other parameters; see :func:`split_profile`).
     """
     n1, n2 = p.n1, p.n2
     k1 = 2 * n1 + 3
+    # θ1 = T θr + t: with ``gain``, θr is θ1 without b11 (the identity otherwise)
+    T = np.eye(k1)
+    t1 = np.zeros(k1)
+    if gain is not None:
+        T = np.delete(T, n1, axis=1)
+        T[n1, :n1] = gain                      # b11 = gain (1 + Σ a1i) − Σ_(j≥2) b1j
+        T[n1, n1:2 * n1 - 1] = -1.0
+        t1[n1] = gain
+    kr = T.shape[1]
+
+    def full(th: np.ndarray) -> np.ndarray:
+        return th if gain is None else T @ th + t1
+
     c0 = np.zeros(noise) if isinstance(noise, int) else np.asarray(noise, dtype=float)
     nc = c0.shape[0]
     mask = np.zeros(y.shape[0])
@@ -541,8 +560,8 @@ def refine_projected(p: SandwichParams, u: np.ndarray, y: np.ndarray, *,
 
     def evaluate(th: np.ndarray
                  ) -> tuple[float, SandwichParams, Response, np.ndarray, np.ndarray] | None:
-        q = _unpack(np.concatenate([th[:k1], np.zeros(2 * n2 - 1)]), n1, n2)
-        c = th[k1:]
+        q = _unpack(np.concatenate([full(th[:kr]), np.zeros(2 * n2 - 1)]), n1, n2)
+        c = th[kr:]
         if not (_stable(q.a1) and _stable(c)):
             return None
         r = _respond_v(q, u)
@@ -554,7 +573,8 @@ def refine_projected(p: SandwichParams, u: np.ndarray, y: np.ndarray, *,
         q = SandwichParams(q.a1, q.b1, q.m2, q.D1, q.D2, a2, b2)
         return (cost, q, r, Phi, eps) if math.isfinite(cost) else None
 
-    theta = np.concatenate([_pack(p)[:k1], c0])
+    theta1 = _pack(p)[:k1]
+    theta = np.concatenate([theta1 if gain is None else np.delete(theta1, n1), c0])
     out = evaluate(theta)
     if out is None:
         msg = 'the starting model is unstable'
@@ -564,14 +584,15 @@ def refine_projected(p: SandwichParams, u: np.ndarray, y: np.ndarray, *,
     it = 0
     stall = 0
     for it in range(1, max_iter + 1):
-        c = theta[k1:]
-        J = np.empty((y.shape[0], k1 + nc))
-        J[:, :k1] = -_fir(q.b2, backlash_jacobian(q, u, r))          # ∂(A2 y − B2 v̂)/∂θ1
+        c = theta[kr:]
+        J = np.empty((y.shape[0], kr + nc))
+        Jv = backlash_jacobian(q, u, r)
+        J[:, :kr] = -_fir(q.b2, Jv if gain is None else Jv @ T)       # ∂(A2 y − B2 v̂)/∂θr
         if nc:
-            J[:, :k1] = _monic_filter(np.zeros(0), c, J[:, :k1])      # … / Cn
+            J[:, :kr] = _monic_filter(np.zeros(0), c, J[:, :kr])      # … / Cn
             zc = _impulse_filter(c, eps)
             for i in range(nc):
-                J[:, k1 + i] = -_shift(zc, i)                         # ∂ε/∂ci = −q^-i/Cn ε
+                J[:, kr + i] = -_shift(zc, i)                         # ∂ε/∂ci = −q^-i/Cn ε
         J *= mask[:, None]
         coef = _lsq(Phi, J)
         J -= Phi @ coef                                               # J = P⊥ ∂ε (Kaufman)
@@ -597,7 +618,7 @@ def refine_projected(p: SandwichParams, u: np.ndarray, y: np.ndarray, *,
             lam *= 4.0
         if not improved or stall >= 3:
             break
-    return Fit(q, theta[k1:].copy(), cost / max(1, y.shape[0] - warmup), eps, it)
+    return Fit(q, theta[kr:].copy(), cost / max(1, y.shape[0] - warmup), eps, it)
 
 
 def kts_step(p: SandwichParams, u: np.ndarray, y: np.ndarray) -> SandwichParams:
@@ -663,10 +684,15 @@ KEEP = 2
 #: the gain-split scalings tried from the best candidate (see :func:`search`)
 VALLEY_SCALES = (0.5, 0.7, 1.4, 2.0)
 #: a model whose L2 numerator coefficient b2j (j ≥ 2) exceeds this, against b21 = 1, gets a
-#: warning that the gain split is degenerate (measured: 0.15–0.7 on every test row the
-#: split is fixed on, the truths 0.15–0.7; 5.9e4 on the shipped xaxis_high_noise bag, where
-#: the equation error falls all the way along the split, std(ô) 1.1e-5 against 0.58)
+#: warning that the gain split is degenerate, and first makes :func:`identify` profile the
+#: criterion along it (measured: 0.15–0.7 on every test row the split is fixed on, the
+#: truths 0.15–0.7; 5.9e4 from the search on the shipped xaxis_high_noise bag, std(ô)
+#: 1.1e-5 against 0.58, where the profile finds a 1 % lower equation error at b22 0.61)
 DEGENERATE_SPLIT = 100.0
+#: L1 DC gains :func:`split_profile` holds, times the starting points' median |gain|, each sign
+PROFILE_GAINS = tuple(2.0 ** (k / 2) for k in range(-6, 7))
+#: Levenberg–Marquardt steps per starting point and gain in :func:`split_profile`
+PROFILE_ITER = 30
 
 
 class Candidate(NamedTuple):
@@ -771,6 +797,79 @@ def search(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, keep: int = KEEP,
     if tick is not None:
         tick()
     return out
+
+
+def l1_gain(p: SandwichParams) -> float:
+    """L1's DC gain B1(1)/A1(1): the gain split (o, D and v scale with it against B22[0] = 1)."""
+    return float(np.sum(p.b1) / (1.0 + np.sum(p.a1)))
+
+
+def degenerate(p: SandwichParams) -> bool:
+    """Whether L2's numerator has run away along the gain split (:data:`DEGENERATE_SPLIT`)."""
+    return p.n2 > 1 and float(np.max(np.abs(p.b2[1:]))) > DEGENERATE_SPLIT
+
+
+class Profile(NamedTuple):
+    """What :func:`split_profile` found."""
+
+    fit: Fit                            #: the best, refined on all the samples
+    gains: list[tuple[float, float]]    #: (L1 DC gain held, equation error on all samples)
+
+
+def split_profile(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *,
+                  tick: Callable[[], None] | None = None) -> Profile:
+    """The equation error profiled along the gain split, for a record whose search ended on
+    a degenerate split (:func:`degenerate`: L2's gain run away, ô ≈ 0).
+
+    L1's DC gain is held (:func:`refine_projected` ``gain=``) at each of ± :data:`PROFILE_GAINS`
+    times the median |gain| of the starting points' linear fits; every starting point of
+    that sign, rescaled to it (B1, D1, D2 times the same factor, L2 by least squares), gets
+    :data:`PROFILE_ITER` steps on the first :data:`EXPLORE_SAMPLES` samples. The best of
+    each gain is scored on all the samples; the best gain is refined there, held, then
+    freely (kept if it does not run away again). ``tick`` is called after each gain.
+    """
+    sub = min(EXPLORE_SAMPLES, u.shape[0])
+    us, ys = u[:sub], y[:sub]
+    mask = np.zeros(sub)
+    mask[min(WARMUP, sub // 4):] = 1.0
+    starts = [p for _, p in starting_points(us, ys, n1, n2)]
+    gains0 = [l1_gain(p) for p in starts]
+    scale = float(np.median(np.abs(gains0)))
+    gains: list[tuple[float, float]] = []
+    best: tuple[float, float, SandwichParams] | None = None
+    for sign in (1.0, -1.0):
+        for factor in PROFILE_GAINS:
+            g = sign * scale * factor
+            fits = []
+            for p, g0 in zip(starts, gains0):
+                if not (g0 * g > 0 and math.isfinite(g0)):
+                    continue
+                s = g / g0
+                q = SandwichParams(p.a1, p.b1 * s, p.m2, p.D1 * s, p.D2 * s, p.a2, p.b2)
+                a2, b2, _, _ = _l2_least_squares(ys, _respond_v(q, us).v, n2, mask)
+                try:
+                    fits.append(refine_projected(
+                        SandwichParams(q.a1, q.b1, q.m2, q.D1, q.D2, a2, b2), us, ys,
+                        max_iter=PROFILE_ITER, gain=g))
+                except IdentifyError:
+                    continue
+            if fits:
+                f = min(fits, key=lambda f: f.cost)
+                cost = _projected_cost(f.params, u, y)
+                if math.isfinite(cost):
+                    gains.append((g, cost))
+                    if best is None or cost < best[0]:
+                        best = (cost, g, f.params)
+            if tick is not None:
+                tick()
+    if best is None:
+        msg = 'no gain along the split gave a stable model'
+        raise IdentifyError(msg)
+    _, g, p = best
+    held = refine_projected(p, u, y, max_iter=100, gain=g)
+    free = refine_projected(held.params, u, y, max_iter=100)
+    fit = free if free.cost <= held.cost and not degenerate(free.params) else held
+    return Profile(fit, sorted(gains))
 
 
 # --------------------------------------------------------------------------- noise
@@ -1107,6 +1206,19 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
 
     cands = search(ut, yt, n1, n2, tick=tick)
     best = cands[0]
+    profile: Profile | None = None
+    split0 = float(np.max(np.abs(best.fit.params.b2[1:]))) if n2 > 1 else 0.0
+    if degenerate(best.fit.params):
+        # the search ran away along the gain split: profile the criterion along it
+        total += 2 * len(PROFILE_GAINS)
+        try:
+            profile = split_profile(ut, yt, n1, n2, tick=tick)
+        except IdentifyError:
+            profile = None
+        if profile is not None and profile.fit.cost < best.fit.cost:
+            best = Candidate(best.start, profile.fit)
+        else:
+            profile = None
     ee = best.fit
     armax: Fit | None = None
     if criterion != 'equation':
@@ -1146,6 +1258,19 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
     tick()
     warnings = []
     split = float(np.max(np.abs(p.b2[1:]))) if n2 > 1 else 0.0
+    if profile is not None and not degenerate(p):
+        # the gains whose criterion is within the 95 % likelihood-ratio band of the best
+        # (the equation error taken as a Gaussian likelihood: ½ N ln(c / c_min) ≤ 1.92)
+        c_min = min(c for _, c in profile.gains)
+        m = n_train - WARMUP
+        near = [g for g, c in profile.gains if 0.5 * m * math.log(c / c_min) <= 1.92]
+        warnings.append(
+            f"weak gain split: the search first ran away along it (L2's numerator to "
+            f'{split0:.3g}, ô ≈ 0); held at {len(profile.gains)} values of L1\'s DC gain, the '
+            f'equation error is lowest near {l1_gain(p):.3g} (kept), but within its 95 % '
+            f'likelihood-ratio band for gains {min(near):.3g} … {max(near):.3g}: ô, D1, D2 and '
+            f"the MKF's x22 = ŷ[k+1] − v[k] are that uncertain (record with less noise or "
+            f'more excitation)')
     if split > DEGENERATE_SPLIT:
         warnings.append(
             f"degenerate gain split: L2's numerator coefficient reaches {split:.3g} against "
@@ -1163,7 +1288,8 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         val_nrmse=nrmse(y_sim[n_train:], y[n_train:]),
         val_nis=float(np.mean(run.nis[n_train:])),
         seconds=time.monotonic() - t0,
-        extra={'equation_cost': ee.cost, 'armax_cost': armax.cost if armax else math.nan},
+        extra={'equation_cost': ee.cost, 'armax_cost': armax.cost if armax else math.nan,
+               **({'split_profile': profile.gains} if profile is not None else {})},
         warnings=tuple(warnings))
 
 

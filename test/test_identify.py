@@ -284,9 +284,14 @@ BACKLASH_CASES = [
     'motor3_load2_low', 'motor3_load2_mid']
 MKF_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine',
-    pytest.param('xaxis_high_noise', marks=_xfail(
-        f'≈ 6× (D → 0); {BIASED}the bound on D is 1.3–8.3 % and models drawn from it reach '
-        '≤ 1.2× in 79–100 % of draws')),
+    pytest.param('xaxis_high_noise', marks=pytest.mark.xfail(strict=False, reason=
+        # not strict: which gain of the flat band is kept rests on differences of 0.05 %
+        # in the criterion, which another machine's rounding may move
+        '≈ 1.8× (6.7× before the split profile); the criterion, not the record: the '
+        'equation error is flat along the split here (95 % band: L1 gains 0.28–1.57, the '
+        "truth's 0.81; held at 0.5×, 1× and 2× the truth's, the MKF is 2.7×, 0.95× and "
+        '5.0×), while the bound on D is 1.3–8.3 % with the noise structure known and '
+        'models drawn from it reach ≤ 1.2× in 79–100 % of draws')),
     pytest.param('paper_sim', marks=_xfail(
         "≈ 2×: D1 is not identifiable from 1400 samples at the paper's noise (bound ≥ 48 %); "
         'models drawn from the bound reach ≤ 1.2× in 33–80 % of draws')),
@@ -321,19 +326,60 @@ def test_mkf_with_the_identified_model_within_1_2_on_the_l2_states(identified: A
 
 
 @pytest.mark.parametrize('name', ALL)
-def test_a_degenerate_gain_split_is_warned_of(identified: Any, name: str) -> None:
-    """xaxis_high_noise's record is too noisy to fix the gain split: the equation error falls
-    all the way along it (b22 ≈ 6e4, std(ô) ≈ 1e-5 against the truth's 0.58); every other
-    row fixes it (|b2j| ≤ 0.7) and gets no warning."""
+def test_a_weak_gain_split_is_warned_of_with_its_band(identified: Any, name: str) -> None:
+    """xaxis_high_noise's record is too noisy to fix the gain split: the search runs away
+    along it (b22 ≈ 6e4, ô ≈ 0), and the profile along L1's DC gain brings the model back
+    (a lower equation error), with a warning that gives the band of gains the criterion
+    cannot tell apart (measured 0.277 … 1.57, the truth's 0.808, kept 0.578); every other
+    row fixes the split (|b2j| ≤ 0.7) and gets no warning."""
     c = identified(name)
     p = SandwichParams.from_model(c.model)
     split = float(np.max(np.abs(p.b2[1:])))
+    assert split < 1.0
     if name == 'xaxis_high_noise':
-        assert split > 1e3
         [w] = c.warnings
-        assert w.startswith('degenerate gain split: ') and 'x22' in w
+        assert w.startswith('weak gain split: ') and 'x22' in w
+        m = re.search(r'lowest near ([-\d.e+]+) \(kept\), .* for gains ([-\d.e+]+) … ([-\d.e+]+):', w)
+        assert m, w
+        kept, lo, hi = map(float, m.groups())
+        assert kept == pytest.approx(ident_mod.l1_gain(p), rel=1e-3)
+        assert lo <= kept <= hi and hi / lo > 2
+        truth = SandwichParams.from_model(normalise(c.truth).model)
+        assert lo <= ident_mod.l1_gain(truth) <= hi          # the truth lies in the band
     else:
-        assert split < 1.0 and not c.warnings
+        assert not c.warnings
+
+
+def test_a_degenerate_gain_split_is_warned_of_where_the_profile_cannot_help(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the profile (here made to fail) xaxis_high_noise's model is the search's
+    degenerate one, and says so."""
+    def fail(*args: Any, **kwargs: Any) -> Any:
+        raise IdentifyError('no gain along the split gave a stable model')
+    monkeypatch.setattr(ident_mod, 'split_profile', fail)
+    truth = bags.bag_info(SHIPPED / 'xaxis_high_noise').model()
+    samples = bags.read_joint_states(SHIPPED / 'xaxis_high_noise')
+    res = identify(samples.u, samples.velocity * truth.velocity_scale, 2, 2,
+                   sample_time=truth.sample_time)
+    assert float(np.max(np.abs(res.params.b2[1:]))) > 1e3
+    [w] = res.warnings
+    assert w.startswith('degenerate gain split: ') and 'x22' in w
+    assert 'split_profile' not in res.extra
+
+
+def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:
+    m = load_model('xaxis').with_noise(Q=1e-6, R=1e-4)
+    u = excitation_input('square_sine', 2000)
+    y = simulate(m, u, seed=3).y
+    p0 = SandwichParams.from_model(normalise(m).model)
+    g0 = ident_mod.l1_gain(p0)
+    free = refine_projected(p0, u, y, max_iter=30)
+    for factor in (0.8, 1.0, 1.25):
+        held = refine_projected(p0, u, y, max_iter=30, gain=factor * g0)
+        assert ident_mod.l1_gain(held.params) == pytest.approx(factor * g0, rel=1e-9)
+        assert held.cost >= free.cost * (1 - 1e-6)        # a constraint costs, never gains
+    assert refine_projected(p0, u, y, max_iter=30, gain=g0).cost == pytest.approx(
+        free.cost, rel=1e-3)                             # at the truth's gain: as free
 
 
 def test_the_model_file_is_normalised_and_loads(identified: Any) -> None:
