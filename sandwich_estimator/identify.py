@@ -804,9 +804,14 @@ def l1_gain(p: SandwichParams) -> float:
     return float(np.sum(p.b1) / (1.0 + np.sum(p.a1)))
 
 
+def l2_split(p: SandwichParams) -> float:
+    """max |b2j| (j ≥ 2) against b21 = 1: about 1 where the record fixes the gain split."""
+    return float(np.max(np.abs(p.b2[1:]))) if p.n2 > 1 else 0.0
+
+
 def degenerate(p: SandwichParams) -> bool:
     """Whether L2's numerator has run away along the gain split (:data:`DEGENERATE_SPLIT`)."""
-    return p.n2 > 1 and float(np.max(np.abs(p.b2[1:]))) > DEGENERATE_SPLIT
+    return l2_split(p) > DEGENERATE_SPLIT
 
 
 class Profile(NamedTuple):
@@ -844,8 +849,7 @@ def split_profile(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *,
             for p, g0 in zip(starts, gains0):
                 if not (g0 * g > 0 and math.isfinite(g0)):
                     continue
-                s = g / g0
-                q = SandwichParams(p.a1, p.b1 * s, p.m2, p.D1 * s, p.D2 * s, p.a2, p.b2)
+                q = _scaled(p, g / g0)
                 a2, b2, _, _ = _l2_least_squares(ys, _respond_v(q, us).v, n2, mask)
                 try:
                     fits.append(refine_projected(
@@ -1206,19 +1210,17 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
 
     cands = search(ut, yt, n1, n2, tick=tick)
     best = cands[0]
-    profile: Profile | None = None
-    split0 = float(np.max(np.abs(best.fit.params.b2[1:]))) if n2 > 1 else 0.0
+    profile: Profile | None = None                  # the split profile, where it is kept
+    split0 = l2_split(best.fit.params)
     if degenerate(best.fit.params):
         # the search ran away along the gain split: profile the criterion along it
         total += 2 * len(PROFILE_GAINS)
         try:
-            profile = split_profile(ut, yt, n1, n2, tick=tick)
+            found: Profile | None = split_profile(ut, yt, n1, n2, tick=tick)
         except IdentifyError:
-            profile = None
-        if profile is not None and profile.fit.cost < best.fit.cost:
-            best = Candidate(best.start, profile.fit)
-        else:
-            profile = None
+            found = None
+        if found is not None and found.fit.cost < best.fit.cost:
+            best, profile = Candidate(best.start, found.fit), found
     ee = best.fit
     armax: Fit | None = None
     if criterion != 'equation':
@@ -1257,7 +1259,7 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
     run = SwitchedKalmanFilter(model, 'mkf').run(u, y)
     tick()
     warnings = []
-    split = float(np.max(np.abs(p.b2[1:]))) if n2 > 1 else 0.0
+    split = l2_split(p)
     if profile is not None and not degenerate(p):
         # the gains whose criterion is within the 95 % likelihood-ratio band of the best
         # (the equation error taken as a Gaussian likelihood: ½ N ln(c / c_min) ≤ 1.92)
