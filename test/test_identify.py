@@ -280,7 +280,7 @@ BACKLASH_CASES = [
         f'D1 +15 % (D2 +3 %); {BIASED}the Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), '
         'and D1 scatters by ±12 % over seeds; the imm likelihood maximised with a '
         'block-diagonal Q gives D1 +20 %, with the truth\'s Q structure given +4.9 %: the '
-        'noise model\'s structure is what is missing (README)')),
+        'noise model\'s structure is what is missing (doc/limits.md)')),
     'motor3_load2_low', 'motor3_load2_mid']
 MKF_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine',

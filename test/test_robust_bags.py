@@ -585,7 +585,7 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
     '8 of 8 runs of this file (evaluate +1.6-2.3, estimate +1.7-2.1 MiB), and in 3 of 3 in '
     'the development venv (evaluate +1.5-1.9, estimate up to +1.9). The floor: evaluate '
     'holds its 0.33 MiB of truth arrays while 1 MiB chunks are decompressed, about 1.0 MiB '
-    'above the baseline before any allocator page (README)'))
+    'above the baseline before any allocator page (doc/limits.md)'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
