@@ -828,15 +828,13 @@ def split_profile(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *,
 
     L1's DC gain is held (:func:`refine_projected` ``gain=``) at each of ± :data:`PROFILE_GAINS`
     times the median |gain| of the starting points' linear fits; every starting point of
-    that sign, rescaled to it (B1, D1, D2 times the same factor, L2 by least squares), gets
+    that sign, rescaled to it (B1, D1, D2 times the same factor; L2 is solved within), gets
     :data:`PROFILE_ITER` steps on the first :data:`EXPLORE_SAMPLES` samples. The best of
     each gain is scored on all the samples; the best gain is refined there, held, then
     freely (kept if it does not run away again). ``tick`` is called after each gain.
     """
     sub = min(EXPLORE_SAMPLES, u.shape[0])
     us, ys = u[:sub], y[:sub]
-    mask = np.zeros(sub)
-    mask[min(WARMUP, sub // 4):] = 1.0
     starts = [p for _, p in starting_points(us, ys, n1, n2)]
     gains0 = [l1_gain(p) for p in starts]
     scale = float(np.median(np.abs(gains0)))
@@ -849,12 +847,9 @@ def split_profile(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *,
             for p, g0 in zip(starts, gains0):
                 if not (g0 * g > 0 and math.isfinite(g0)):
                     continue
-                q = _scaled(p, g / g0)
-                a2, b2, _, _ = _l2_least_squares(ys, _respond_v(q, us).v, n2, mask)
-                try:
-                    fits.append(refine_projected(
-                        SandwichParams(q.a1, q.b1, q.m2, q.D1, q.D2, a2, b2), us, ys,
-                        max_iter=PROFILE_ITER, gain=g))
+                try:                 # (refine_projected solves L2 itself at every step)
+                    fits.append(refine_projected(_scaled(p, g / g0), us, ys,
+                                                 max_iter=PROFILE_ITER, gain=g))
                 except IdentifyError:
                     continue
             if fits:
