@@ -1495,6 +1495,7 @@ def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = Non
     good = 0
     problem: str | None = None
     complete = False
+    unchecked = not check and visit is None       # chunks counted, not decompressed
     with path.open('rb') as f:
         try:
             if f.read(8) != MCAP_MAGIC:
@@ -1518,7 +1519,6 @@ def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = Non
                         raise _Stop(f'the footer at byte {at} is damaged')
                     good, complete = size, True
                     break
-                unchecked = not check and visit is None
                 if op == 0x07 and unchecked:      # a message index: what its chunk holds
                     messages += _index_entries(f.read(length), at)
                     good = at + 9 + length
@@ -1549,7 +1549,7 @@ def scan_mcap(path: str | Path, visit: Callable[[int, bytes], None] | None = Non
         except _Stop as stop:
             problem = str(stop)
     return McapScan(path, size, complete, chunks, messages, good, problem,
-                    checked=check or visit is not None)
+                    checked=not unchecked)
 
 
 #: custom_data key of a recovered bag: what was read and where reading stopped
