@@ -334,8 +334,7 @@ def test_a_weak_gain_split_is_warned_of_with_its_band(identified: Any, name: str
     row fixes the split (|b2j| ≤ 0.7) and gets no warning."""
     c = identified(name)
     p = SandwichParams.from_model(c.model)
-    split = float(np.max(np.abs(p.b2[1:])))
-    assert split < 1.0
+    assert ident_mod.l2_split(p) < 1.0
     if name == 'xaxis_high_noise':
         [w] = c.warnings
         assert w.startswith('weak gain split: ') and 'x22' in w
@@ -361,7 +360,7 @@ def test_a_degenerate_gain_split_is_warned_of_where_the_profile_cannot_help(
     samples = bags.read_joint_states(SHIPPED / 'xaxis_high_noise')
     res = identify(samples.u, samples.velocity * truth.velocity_scale, 2, 2,
                    sample_time=truth.sample_time)
-    assert float(np.max(np.abs(res.params.b2[1:]))) > 1e3
+    assert ident_mod.l2_split(res.params) > 1e3
     [w] = res.warnings
     assert w.startswith('degenerate gain split: ') and 'x22' in w
     assert 'split_profile' not in res.extra

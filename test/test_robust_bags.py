@@ -456,11 +456,11 @@ def test_a_broken_bag_is_refused_with_one_line_naming_the_file(results, job: str
 
 
 def test_a_cut_bag_says_where_its_records_break_and_what_is_readable(results) -> None:
-    import re
-
     """The refusal decompresses nothing (its memory is a record's, whatever the chunks
     hold): it counts the chunk records found whole and the messages their indexes list.
     Where those indexes are whole, that is what decompressing every chunk finds."""
+    import re
+
     for name in ('cut_in_first_chunk', 'cut_after_first_chunk', 'cut_in_last_chunk',
                  'cut_before_data_end'):
         line = results[f'{name}/estimate']['stderr'].strip()
