@@ -512,6 +512,17 @@ def _assert_healthy(P: np.ndarray, what: str) -> None:
     assert low >= -1e-12, (what, low)
 
 
+def _assert_all_healthy(Ps: np.ndarray, xs: np.ndarray) -> None:
+    """A run's (N, n, n) covariances and (N, n) states: all finite, every P symmetric to
+    1e-12 relative, its smallest eigenvalue ≥ −1e-12 ‖P‖ (the soaks' check)."""
+    assert np.all(np.isfinite(Ps)) and np.all(np.isfinite(xs))
+    scale = np.max(np.abs(Ps), axis=(1, 2))
+    asym = np.max(np.abs(Ps - Ps.transpose(0, 2, 1)), axis=(1, 2))
+    assert np.all(asym <= 1e-12 * scale)
+    ev = np.linalg.eigvalsh(Ps)
+    assert np.all(ev[:, 0] >= -1e-12 * np.abs(ev).max(axis=1))
+
+
 def _random_model(rng: np.random.Generator, n1: int, n2: int, q: float, r: float, p0: float,
                   full: bool) -> SandwichModel:
     def stable(n: int) -> np.ndarray:
@@ -595,13 +606,7 @@ def test_a_million_steps_keep_P_healthy() -> None:
             out = fast.run_sequence(est._spec, mode, x, P, op, vp, U, Y, zones=zones,
                                     v_true_prev=v_true, scalar=est._scalar)
             x, P, op, vp = out.x, out.P, out.o_prev, out.v_prev
-            Ps = out.result.P
-            assert np.all(np.isfinite(Ps)) and np.all(np.isfinite(out.result.x))
-            scale = np.max(np.abs(Ps), axis=(1, 2))
-            asym = np.max(np.abs(Ps - Ps.transpose(0, 2, 1)), axis=(1, 2))
-            assert np.all(asym <= 1e-12 * scale)
-            ev = np.linalg.eigvalsh(Ps)
-            assert np.all(ev[:, 0] >= -1e-12 * np.abs(ev).max(axis=1))
+            _assert_all_healthy(out.result.P, out.result.x)
             zones_seen += np.bincount(out.result.zone, minlength=4)
         assert min(zones_seen[1:]) > 0.2 * chunk * chunks, zones_seen   # all zones, often
 
@@ -650,14 +655,8 @@ def test_a_million_imm_steps_keep_P_healthy() -> None:
     zones_seen = np.zeros(4, dtype=np.int64)
     for _ in range(chunks):
         out = est.run(U, Y)
-        Ps = out.P
-        assert np.all(np.isfinite(Ps)) and np.all(np.isfinite(out.x))
+        _assert_all_healthy(out.P, out.x)
         assert np.all(np.isfinite(out.zone_probabilities))  # type: ignore[attr-defined]
-        scale = np.max(np.abs(Ps), axis=(1, 2))
-        asym = np.max(np.abs(Ps - Ps.transpose(0, 2, 1)), axis=(1, 2))
-        assert np.all(asym <= 1e-12 * scale)
-        ev = np.linalg.eigvalsh(Ps)
-        assert np.all(ev[:, 0] >= -1e-12 * np.abs(ev).max(axis=1))
         zones_seen += np.bincount(out.zone, minlength=4)
     assert est.k == chunk * chunks                      # type: ignore[attr-defined]
     assert min(zones_seen[1:]) > 0.2 * chunk * chunks, zones_seen   # all zones, often
