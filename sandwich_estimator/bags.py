@@ -593,17 +593,31 @@ def _fast_raw(path: Path, names: set[str] | None
 
     def messages(per_topic: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
                  ) -> Iterator[tuple[str, str, int, bytes]]:
-        parts = [(t, v) for t, v in per_topic.items() if v[1].shape[0]]
+        parts: list[Any] = [(t, v) for t, v in per_topic.items() if v[1].shape[0]]
         per_topic.clear()
         if not parts:
             return
         raw = parts[0][1][0]
-        owner = np.concatenate([np.full(v[1].shape[0], i) for i, (_, v) in enumerate(parts)])
-        starts = np.concatenate([v[1] for _, v in parts])
-        lengths = np.concatenate([v[2] for _, v in parts])
-        logs = np.concatenate([v[3] for _, v in parts])
         names_ = [t for t, _ in parts]
-        del parts[:]
+        # the topics' messages gathered into one set of arrays, each topic's dropped once
+        # copied; offsets and lengths as int32 (a chunk is at most MAX_CHUNK_BYTES): 18 bytes
+        # a message where int64 copies beside the topics' own came to 56
+        n = sum(v[1].shape[0] for _, v in parts)
+        owner = np.empty(n, dtype=np.uint16 if len(parts) < 1 << 16 else np.int64)
+        starts = np.empty(n, dtype=np.int32)
+        lengths = np.empty(n, dtype=np.int32)
+        logs = np.empty(n, dtype=np.int64)
+        a = 0
+        for i in range(len(parts)):
+            v = parts[i][1]
+            parts[i] = None
+            b = a + v[1].shape[0]
+            owner[a:b] = i
+            starts[a:b] = v[1]
+            lengths[a:b] = v[2]
+            logs[a:b] = v[3]
+            a = b
+            v = None
         order = np.lexsort((starts, logs))         # by log time, ties in file order
         mv = raw.data                               # a memoryview of the chunk
         for a in range(0, order.shape[0], 1024):    # Python ints for 1024 at a time
@@ -753,8 +767,11 @@ class _FastReadUnsupported(Exception):  # a signal, not an error
     """The fast MCAP reader cannot vouch for this bag; the rosbags reader takes it."""
 
 
-#: messages per block when reading through rosbags (the fast reader gives one per chunk)
-READ_BLOCK = 10_000
+#: messages per block when a topic's payloads are gathered one message at a time (through
+#: rosbags, or where the fast reader refused mid-way; the fast reader gives one block per
+#: chunk): each a bytes object until its block is joined, so ≈ 140 kB of them at a time
+#: (10 000 held 1.4 MB, more than the input chunk itself)
+READ_BLOCK = 1024
 
 
 def _joint_fallback(joint: str) -> cdr.Fallback:
