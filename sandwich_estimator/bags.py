@@ -2193,13 +2193,15 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
             nu[rows_k[last]] = inn_rows[hit[last], 0]
             S[rows_k[last]] = inn_rows[hit[last], 1]
         probs = _placed_rows(get(topics.EST_ZONE_PROBABILITIES), 3, ref_log, N)
-        order = np.argsort(stamps, kind='stable')
+        # by stamp; where the stamps are in order already (a bag this package wrote), the
+        # arrays as they are: no second copy of the covariances (N·n² floats)
+        order = None if np.all(stamps[1:] >= stamps[:-1]) else np.argsort(stamps, kind='stable')
         parent = ns[:-len(topics.EST_SMOOTHED) - 1] if ns.endswith('/' + topics.EST_SMOOTHED) else None
         source = parent if parent in spaces else None
 
-        def take(a: np.ndarray | None, _o: np.ndarray = order) -> np.ndarray | None:
-            return None if a is None else a[_o]
-        out[ns] = EstimateSeries(ns, stamps[order], names, x[order], take(P), take(zone),
+        def take(a: Any, _o: np.ndarray | None = order) -> Any:
+            return a if a is None or _o is None else a[_o]
+        out[ns] = EstimateSeries(ns, take(stamps), names, take(x), take(P), take(zone),
                                  take(v), take(nu), take(S),
                                  filters.get(source if source is not None else ns),
                                  take(probs), source)
