@@ -2232,14 +2232,18 @@ class BagWriter:
     Everything goes to ``.<name>.XXXX.partial/<name>`` beside ``path`` and is renamed to
     ``path`` by :meth:`close` only when complete; an error or interrupt leaves nothing.
     ``overwrite`` replaces an existing bag directory (never any other directory).
+    ``bulk``: the storage takes whole chunks of records too (:class:`_BulkMcap`),
+    compressed on a worker thread unless ``threaded`` is False.
     """
 
     def __init__(self, path: str | Path, *, overwrite: bool = False, compress: bool = True,
-                 custom_data: Mapping[str, str] | None = None, bulk: bool = False) -> None:
+                 custom_data: Mapping[str, str] | None = None, bulk: bool = False,
+                 threaded: bool = True) -> None:
         self.path = Path(path)
         self.overwrite = overwrite
         self.compress = compress
         self.bulk = bulk            # the bulk MCAP storage (write_chunk; see _BulkMcap)
+        self.threaded = threaded    # bulk: chunks compressed on a worker thread (_BulkMcap)
         self.custom_data = dict(custom_data or {})
         self._tmp: Path | None = None
         self._writer: Writer | None = None
@@ -2269,6 +2273,8 @@ class BagWriter:
             for key, value in self.custom_data.items():
                 writer.set_custom_data(key, value)
             writer.open()
+            if self.bulk:
+                writer.storage.threaded = self.threaded
         except (OSError, WriterError) as err:
             self.abort()
             msg = f'{self.path}: cannot write bag: {err}'
@@ -2428,9 +2434,16 @@ class _BulkMcap:
     from :meth:`write_chunk` in bulk (built as rows, :class:`_ChunkStream`): a whole chunk
     at once, or piece by piece into an open chunk compressed as they come; or from
     :meth:`write` one message at a time.  A worker thread compresses and writes them in
-    order (compression releases the GIL), at most two tasks waiting; every chunk's frame
-    states its content size (:func:`_with_content_size`).
+    order (compression releases the GIL), at most two tasks waiting, unless
+    :attr:`threaded` is False (they are then compressed and written in the caller's
+    thread); every chunk's frame states its content size (:func:`_with_content_size`).
     """
+
+    #: whether a worker thread compresses and writes the chunks.  Off for a small bag
+    #: (:data:`LEAN_INPUT_BYTES`): the thread gains nothing measurable there (a 110 000-sample
+    #: bag: 1.00-1.16 s either way), and without it (and its malloc arena) the peak memory
+    #: of estimating a 0.8 MB bag came 0.6-0.9 MiB lower (fresh processes)
+    threaded = True
 
     def __init__(self, path: Path, compression: Any) -> None:
         from importlib.metadata import version
@@ -2556,7 +2569,11 @@ class _BulkMcap:
         self._submit(self._emit, entries, start, end, usize, whole)
 
     def _submit(self, fn: Callable[..., None], *args: Any) -> None:
-        """``fn(*args)`` on the worker thread, in order; at most two waiting (memory)."""
+        """``fn(*args)`` on the worker thread, in order; at most two waiting (memory).  Here
+        and now where the storage is not :attr:`threaded`."""
+        if not self.threaded:
+            fn(*args)
+            return
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
@@ -3395,7 +3412,8 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
         early = feed(first_block) if first_block is not None else []
         rows_of = _EstimateRows(model, list(spaces), probabilities=probabilities,
                                 smoothed=spaces if smooth else ())
-        with BagWriter(out, overwrite=overwrite, custom_data=custom, bulk=True) as bag:
+        with BagWriter(out, overwrite=overwrite, custom_data=custom, bulk=True,
+                       threaded=not lean) as bag:
             _add_estimate_topics(bag, spaces, bool(diag_every), probabilities=probabilities,
                                  smoothed=spaces if smooth else ())
             layout, row_topics = rows_of.layout(bag)

@@ -601,19 +601,35 @@ def test_estimate_writes_the_reference_messages_for_an_experiment(tmp_path: Path
 def test_a_large_input_is_estimated_a_chunk_at_a_time_with_the_same_messages(
         tmp_path: Path, monkeypatch: Any) -> None:
     """Bags from LEAN_INPUT_BYTES on go a whole input chunk per block, each output chunk
-    joined and compressed in one call: the very messages of the reference; every output
-    chunk states its size (one-shot and streamed frames alike)."""
+    joined and compressed in one call on the writer's worker thread (smaller ones are
+    compressed as the blocks come, in the caller's thread): the very messages of the
+    reference; every output chunk states its size (one-shot and streamed frames alike)."""
+    import threading
+
     import zstandard
     from mcap.reader import make_reader
 
     src = tmp_path / 'exp'
     bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=7000)
+    # where each output chunk is written: the caller's thread for a lean input (no worker
+    # thread, no malloc arena of its own), the worker thread for a large one
+    writers: dict[str, set[str]] = {'lean': set(), 'whole': set()}
+    mode = 'lean'
+    emit = bags._BulkMcap._emit
+
+    def spy(self: Any, *args: Any) -> None:
+        writers[mode].add(threading.current_thread().name)
+        emit(self, *args)
+    monkeypatch.setattr(bags._BulkMcap, '_emit', spy)
     assert bags._lean(src)
     lean = tmp_path / 'lean'
     bags.estimate_bag(src, lean, model=load_model('xaxis'), filters=['mkf', 'kf'])
+    mode = 'whole'
     monkeypatch.setattr(bags, 'LEAN_INPUT_BYTES', 0)
     assert not bags._lean(src)
     _estimate_both(src, tmp_path, 'whole', filters=['mkf', 'kf'])
+    assert writers['lean'] == {threading.main_thread().name}
+    assert writers['whole'] and all(n.startswith('mcap-chunks') for n in writers['whole'])
     assert all_messages(lean) == all_messages(tmp_path / 'whole_False')
     for out in (lean, tmp_path / 'whole_False'):
         mcap = next(out.glob('*.mcap'))
