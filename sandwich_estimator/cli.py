@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import stat
 import sys
 from collections.abc import Callable, Sequence
 
@@ -191,7 +193,57 @@ def _load_commands(argv: Sequence[str] | None = None) -> None:
         _load_commands()
 
 
+#: the commands that read bags, and the size under which every file or bag directory a
+#: command line names must stay for such a command to keep its heap lean (:func:`_lean_heap`)
+LEAN_HEAP_COMMANDS = frozenset({'estimate', 'evaluate', 'identify', 'plot', 'recover'})
+LEAN_HEAP_BYTES = 2 << 20
+
+
+def _largest_named(words: Sequence[str]) -> int:
+    """The size of the largest file or directory the words of a command line name (a
+    directory: its regular files one level down, as a bag's); nothing is opened."""
+    largest = 0
+    for word in words:
+        try:
+            st = os.stat(word)
+            if stat.S_ISREG(st.st_mode):
+                largest = max(largest, st.st_size)
+            elif stat.S_ISDIR(st.st_mode):
+                with os.scandir(word) as entries:
+                    largest = max(largest, sum(e.stat().st_size for e in entries if e.is_file()))
+        except (OSError, ValueError):
+            continue
+    return largest
+
+
+def _lean_heap() -> bool:
+    """Fix glibc's malloc thresholds at their documented defaults (128 KiB), which glibc
+    otherwise raises as large blocks are freed: a bag's chunks (≈ 1 MiB each, decompressed)
+    then stay mapped only while they are read, instead of leaving 1 MiB holes in the heap.
+    Peak memory of ``sandwich evaluate`` with a 0.8 MB truth bag, above the same command
+    with a 0.1 MB one, in fresh processes: 1.06-1.40 MiB, against 1.34-1.70 without
+    (``estimate``: 1.20-1.40 against 0.97-1.33, no gain; doc/limits.md).  It costs time
+    where arrays of more than 128 KiB come and go (identify on a 4 MB bag: 9.4-10.2 s
+    against 8.0-9.5 s; on a 20 MB one 33 s against 25-30 s), so only small inputs get it
+    (:data:`LEAN_HEAP_BYTES`; none measurable on a 1.9 MB bag).  False where the C library
+    has no ``mallopt`` (not glibc)."""
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3          # glibc's <malloc.h>
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    return bool(mallopt(m_mmap_threshold, 128 << 10)) and bool(mallopt(m_trim_threshold, 128 << 10))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``sandwich`` command; ``argv`` None: this process is the command (its own
+    arguments, and, for a command reading small bags, a lean heap: :func:`_lean_heap`)."""
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] in LEAN_HEAP_COMMANDS \
+            and _largest_named(sys.argv[2:]) < LEAN_HEAP_BYTES:
+        _lean_heap()
     _load_commands(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:

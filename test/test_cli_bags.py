@@ -280,3 +280,48 @@ def test_progress_bar_draws_on_stderr_and_ends_the_line(capsys: pytest.CaptureFi
     quiet = cli_bags.Progress('work', enabled=False)
     quiet(1, 2)
     assert capsys.readouterr().err == ''
+
+
+class _Decided(Exception):
+    """Raised where main has made its heap decision (its first import of the commands)."""
+
+
+def test_a_command_reading_small_bags_keeps_its_heap_lean(tmp_path: Path, monkeypatch: Any) -> None:
+    """A command that reads bags, run as the process's own command (``sandwich …``), fixes
+    glibc's malloc thresholds where every file or bag it names is under LEAN_HEAP_BYTES;
+    a larger bag, another command, or ``cli.main(argv)`` (a library call: someone else's
+    process) leave the allocator as it is.  On this glibc the call succeeds."""
+    small = tmp_path / 'small'
+    small.mkdir()
+    (small / 'small.mcap').write_bytes(b'\0' * 1000)
+    (small / 'metadata.yaml').write_text('x: 1\n')
+    large = tmp_path / 'large'
+    large.mkdir()
+    with open(large / 'large.mcap', 'wb') as f:
+        f.truncate(cli.LEAN_HEAP_BYTES)                 # sparse: no disk, its size counts
+    assert cli._largest_named([str(small), str(large / 'large.mcap'), '--out',
+                               str(tmp_path / 'missing')]) == cli.LEAN_HEAP_BYTES
+    assert cli._largest_named([str(small)]) == 1005
+    calls: list[int] = []
+    monkeypatch.setattr(cli, '_lean_heap', lambda: bool(calls.append(1)) or True)
+
+    def decided(argv: Any = None) -> None:
+        raise _Decided
+    monkeypatch.setattr(cli, '_load_commands', decided)
+    for argv, lean in ((['estimate', str(small), '--out', str(tmp_path / 'o')], True),
+                       (['evaluate', str(small), '--truth', str(small)], True),
+                       (['plot', str(small), '--truth', str(large)], False),
+                       (['identify', str(large), '--orders', '2', '2'], False),
+                       (['bench'], False), (['make-bags', str(small)], False)):
+        calls.clear()
+        monkeypatch.setattr(sys, 'argv', ['sandwich', *argv])
+        with pytest.raises(_Decided):
+            cli.main()
+        assert calls == ([1] if lean else []), argv
+        calls.clear()
+        with pytest.raises(_Decided):
+            cli.main(argv)
+        assert calls == [], argv
+    code = 'from sandwich_estimator import cli; print(cli._lean_heap())'
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+    assert proc.stdout.strip() == 'True'
