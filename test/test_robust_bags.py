@@ -4,10 +4,17 @@ test_robust_files.py).
 Every damaged bag goes through each reader entry point a user meets: ``sandwich estimate``,
 ``sandwich identify``, ``sandwich evaluate`` (the damaged bag as ``--truth``, or as the
 estimate bag), ``sandwich plot`` (the damaged estimate bags) and the replay node's loader
-(``replay_node.ReplaySource``, which reads the bag through once at start).  One child process imports everything once, then runs
-each (case, entry point) in a fork of its own, with its address space limited to 3 GiB and
-ended by an alarm after 30 s, an audit hook recording every file opened, two forks at a
-time; it reports exit code, output, time and peak resident memory (``ru_maxrss``).
+(``replay_node.ReplaySource``, which reads the bag through once at start).  One child process
+imports everything once, then runs each (case, entry point) in a fork of its own, with its
+address space limited to 3 GiB and ended by an alarm after 30 s, an audit hook recording
+every file opened, two jobs at a time; it reports exit code, output, time and peak resident
+memory (``ru_maxrss``; ``VmHWM`` in a fresh process).  A case whose bag may be read whole
+(the good .mcap, the flipped bytes) runs instead in a fresh process, as ``sandwich …`` runs
+(against a baseline run the same way): a fork's peak is not the command's memory.  It starts
+from the parent's heap, whose free space absorbs what the job allocates (the same estimate
+measured +0.0 and +2.4 MiB above its baseline, by what the parent had run before), and it
+counts a page of library code only once the fork itself runs it (evaluate: 1.0 MiB of
+libcrypto's, touched by one hash).
 
 The cases: a bag written as rosbags and recorder_node write it (6000 samples, ≈ 0.8 MB,
 zstd chunks without CRC) cut at 10 points of its record structure, with 10 single-byte
@@ -224,20 +231,77 @@ def _estimate_cases(tmp: Path, est: Path) -> dict[str, tuple[Path, str]]:
     return out
 
 
-#: runs in the child: each job through cli.main (or ReplaySource) in a fork of its own
-_CHILD = textwrap.dedent('''
+#: one job, in a fork of the child or in a fresh process of its own: an alarm after 30 s,
+#: an audit hook recording every file opened under ``root``, the row written to ``path``
+_JOB = textwrap.dedent('''
     import contextlib, io, json, os, resource, signal, sys, time, traceback
+
+    def run_job(job, path, root, fresh):
+        signal.alarm(30)                       # SIGALRM ends the job, even in C code
+        opened = []
+
+        def hook(event, args):
+            if event == 'open' and isinstance(args[0], (str, bytes)):
+                p = os.fsdecode(args[0])
+                if p.startswith(root):
+                    opened.append(p)
+        sys.addaudithook(hook)
+        out, err = io.StringIO(), io.StringIO()
+        t0 = time.perf_counter()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                from sandwich_estimator import cli
+                from sandwich_estimator.errors import SandwichError
+                if job['argv'][0] == 'replay':
+                    from sandwich_estimator.ros import replay_node
+                    try:
+                        records = replay_node.ReplaySource(job['argv'][1], None, 0.0)
+                        rc = 0
+                        print(f'{len(records)} records')
+                    except SandwichError as e:
+                        rc = 2
+                        print(f'ERROR: {e}', file=sys.stderr)
+                elif fresh:                    # this process is the command, as `sandwich …`
+                    sys.argv = ['sandwich', *job['argv']]
+                    rc = cli.main()
+                else:
+                    rc = cli.main(job['argv'])
+            except BaseException:              # what must not happen: report it
+                rc = 'raised'
+                err.write(traceback.format_exc())
+        if fresh:      # ru_maxrss would keep the spawning process's peak across exec
+            with open('/proc/self/status') as f:
+                peak = next(int(x.split()[1]) for x in f if x.startswith('VmHWM:'))
+        else:
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        row = {'id': job['id'], 'rc': rc, 'stdout': out.getvalue(), 'stderr': err.getvalue(),
+               'seconds': time.perf_counter() - t0, 'opened': sorted(set(opened)),
+               'maxrss_kb': peak}
+        with open(path + '.tmp', 'w') as f:
+            f.write(json.dumps(row))
+        os.replace(path + '.tmp', path)
+''')
+
+#: a job in a fresh process: ``python -c _FRESH JOB ROW ROOT``
+_FRESH = _JOB + textwrap.dedent('''
+    import resource
+    resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+    run_job(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], True)
+''')
+
+#: runs in the child: each job through cli.main (or ReplaySource) in a fork of its own, or
+#: (``fresh``) in a fresh process, as a user runs it; two at a time
+_CHILD = _JOB + textwrap.dedent('''
     resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot
     from sandwich_estimator import bags, cli
-    from sandwich_estimator.errors import SandwichError
     from sandwich_estimator.ros import replay_node
     cli._load_commands()
     bags.typestore()
-    PARALLEL = 2                               # forks at a time
-    root = sys.argv[1]
+    PARALLEL = 2                               # jobs at a time
+    root, fresh_code = sys.argv[1], sys.argv[2]
     os.makedirs(os.path.join(root, 'rows'), exist_ok=True)
     running = {}                               # pid → (job, row file)
 
@@ -261,41 +325,15 @@ _CHILD = textwrap.dedent('''
         while len(running) >= PARALLEL:
             reap()
         path = os.path.join(root, 'rows', f'{n}.json')
-        pid = os.fork()
-        if pid == 0:                           # the job, alone
-            signal.alarm(30)                   # SIGALRM ends the fork, even in C code
-            opened = []
-
-            def hook(event, args):
-                if event == 'open' and isinstance(args[0], (str, bytes)):
-                    p = os.fsdecode(args[0])
-                    if p.startswith(root):
-                        opened.append(p)
-            sys.addaudithook(hook)
-            out, err = io.StringIO(), io.StringIO()
-            t0 = time.perf_counter()
-            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-                try:
-                    if job['argv'][0] == 'replay':
-                        try:
-                            records = replay_node.ReplaySource(job['argv'][1], None, 0.0)
-                            rc = 0
-                            print(f'{len(records)} records')
-                        except SandwichError as e:
-                            rc = 2
-                            print(f'ERROR: {e}', file=sys.stderr)
-                    else:
-                        rc = cli.main(job['argv'])
-                except BaseException:          # what must not happen: report it
-                    rc = 'raised'
-                    err.write(traceback.format_exc())
-            row = {'id': job['id'], 'rc': rc, 'stdout': out.getvalue(), 'stderr': err.getvalue(),
-                   'seconds': time.perf_counter() - t0, 'opened': sorted(set(opened)),
-                   'maxrss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}
-            with open(path + '.tmp', 'w') as f:
-                f.write(json.dumps(row))
-            os.replace(path + '.tmp', path)
-            os._exit(0)
+        if job.get('fresh'):
+            env = {**os.environ, 'MPLBACKEND': 'Agg'}
+            pid = os.posix_spawn(sys.executable, [sys.executable, '-c', fresh_code, json.dumps(job),
+                                                  path, root], env)
+        else:
+            pid = os.fork()
+            if pid == 0:                       # the job, alone
+                run_job(job, path, root, False)
+                os._exit(0)
         running[pid] = (job, path)
     while running:
         reap()
@@ -354,13 +392,15 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         argv, _ = _argv(entry, case, outs / f'warm_{entry}', good, small_est)
         jobs.append({'id': f'warm/{entry}', 'argv': argv, 'warm': True})
         (outs / f'warm_{entry}').mkdir(parents=True)
-    for entry in (*ENTRY_POINTS, 'evaluate_estimate', 'plot'):
-        # the baseline: the same command with a small valid bag for the damaged one
-        case = small_est if entry in ('evaluate_estimate', 'plot') else small
-        jid = f'baseline0/{entry}'
-        argv, reads = _argv(entry, case, outs / f'baseline_{entry}', good, small_est)
-        jobs.append({'id': jid, 'argv': argv})
-        meta[jid] = {'reads': reads, 'out': outs / f'baseline_{entry}', 'worker': 0, 'case': case}
+    for worker in ('0', 'fresh'):
+        for entry in (*ENTRY_POINTS, 'evaluate_estimate', 'plot'):
+            # the baseline: the same command with a small valid bag for the damaged one
+            case = small_est if entry in ('evaluate_estimate', 'plot') else small
+            jid = f'baseline{worker}/{entry}'
+            o = outs / f'baseline{worker}_{entry}'
+            argv, reads = _argv(entry, case, o, good, small_est)
+            jobs.append({'id': jid, 'argv': argv, 'fresh': worker == 'fresh'})
+            meta[jid] = {'reads': reads, 'out': o, 'worker': worker, 'case': case}
     for group, entries in ((cases, ENTRY_POINTS), (ecases, ESTIMATE_ENTRY_POINTS),
                            (pcases, ('estimate', 'evaluate'))):
         for name, (case, want) in group.items():
@@ -374,12 +414,16 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                 jid = f'{name}/{entry}'
                 o = outs / name / entry
                 argv, reads = _argv(entry, case, o, good, small_est)
-                jobs.append({'id': jid, 'argv': argv})
+                # a bag that may be read whole runs as a user runs it, in a process of its own
+                # (its memory is then the command's, not a fork's: the module's docstring)
+                worker = 'fresh' if _may_be_read(name) else '0'
+                jobs.append({'id': jid, 'argv': argv, 'fresh': worker == 'fresh'})
                 meta[jid] = {'case': case, 'want': want, 'reads': reads, 'out': o, 'entry': entry,
-                             'worker': 0}
+                             'worker': worker}
     for m in meta.values():
         m['out'].mkdir(parents=True)
-    proc = subprocess.run([sys.executable, '-c', _CHILD, str(tmp)], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, '-c', _CHILD, str(tmp), _FRESH],
+                          capture_output=True, text=True,
                           input=''.join(json.dumps(j) + '\n' for j in jobs),
                           timeout=120 + 31 * len(jobs), cwd=tmp, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -396,7 +440,9 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     if os.environ.get('ROBUST_BAGS_DUMP'):
         Path(os.environ['ROBUST_BAGS_DUMP']).write_text(json.dumps(
             {k: {**v, 'reads': [str(x) for x in v['reads']], 'out': str(v['out']),
-                 'case': str(v.get('case', ''))} for k, v in rows.items() if isinstance(v, dict)}))
+                 'case': str(v.get('case', '')),
+                 'size': _size(v['case']) if v.get('case') else 0}
+             for k, v in rows.items() if isinstance(v, dict)}))
     rows['_outside'] = inputs / 'bags' / 'outside'
     return rows
 
@@ -537,6 +583,12 @@ def _flipped(job: str) -> bool:
     return job.startswith(('flip_', 'estimate_flip_', 'payload_flip_'))
 
 
+def _may_be_read(case: str) -> bool:
+    """Whether a case's bag may be read whole (the good .mcap, a flipped byte): the cases
+    whose memory :func:`test_memory_of_a_successful_read_is_under_twice_the_input` checks."""
+    return case == 'mcap_given_directly' or _flipped(case)
+
+
 @pytest.mark.parametrize('job', [
     f'payload_flip_{i}/{e}' for i in range(PAYLOAD_FLIPS) for e in ('estimate', 'evaluate')])
 def test_a_garbage_value_is_counted_and_never_published(results, job: str) -> None:
@@ -570,22 +622,16 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    'at the limit for a 0.8 MB bag, not under it with a margin: over in 11 of 12 runs '
-    'measured 2026-12-15 (under in one full-suite run); not strict, so that neither outcome '
-    'fails the run. '
-    'A read holds one decompressed input chunk, 1 MiB (rosbags and rosbag2 write chunks of '
-    'about 1 MiB; a zstd frame of one segment needs its whole chunk to decompress, streamed '
-    'or not), where the 700-sample baseline holds 0.3 MiB, and evaluate the truth arrays '
-    'besides. Measured in these forks: evaluate +1.4-2.0 MiB against the 1.6 MiB limit, '
-    'estimate +1.0-2.1, identify up to +1.6, replay up to +1.2, an estimate bag (1.2 MB) '
-    'evaluated +0.5-1.0 and plotted +1.2, payload flips (2.1 MB) up to +2.1; memray puts the '
-    'difference in peak allocations at 0.7-1.0 MB for estimate and 1.3-1.4 MB for evaluate '
-    "and identify, the rest is the allocator; test_fastbag checks that estimate's does not "
-    'grow with the bag. Measured again (2026-12-15) in a fresh install, as in CI: over in '
-    '8 of 8 runs of this file (evaluate +1.6-2.3, estimate +1.7-2.1 MiB), and in 3 of 3 in '
-    'the development venv (evaluate +1.5-1.9, estimate up to +1.9). The floor: evaluate '
-    'holds its 0.33 MiB of truth arrays while 1 MiB chunks are decompressed, about 1.0 MiB '
-    'above the baseline before any allocator page (doc/limits.md)'))
+    'under the limit, but without a margin for the allocator: measured 2026-12-15 in fresh '
+    'processes, as a user runs the command (a fork is no measure of it: the docstring), after '
+    'the lean heap of small commands, output chunks compressed in the calling thread and '
+    "narrower index arrays in iter_raw: under in 10 of 10 runs of this file, each run's "
+    'largest case at 0.91-0.98 of twice its input (estimate up to 0.98, evaluate 0.98, replay '
+    '0.97, plot 0.55, identify 0.42). Not strict, so that neither outcome fails the run. What '
+    'is left is one decompressed input chunk, 1 MiB (rosbags and rosbag2 write chunks of about '
+    '1 MiB; a zstd frame of one segment needs its whole chunk to decompress), where the '
+    "700-sample baseline holds 0.2 MiB, with its compressed copy, and evaluate's truth arrays "
+    '(doc/limits.md)'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     """The good .mcap and the flipped bags (read whole, or refused after reading)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
