@@ -1212,7 +1212,10 @@ def _walked_records(plain: bytes, usize: int) -> tuple[np.ndarray, np.ndarray, n
     22-byte head); a record of another kind overrunning the end ends the walk, as there."""
     from array import array
 
-    offs, owners, lens = array('q'), array('q'), array('q')   # no Python object per record
+    # no Python object per record; int32 offsets and lengths (a chunk holds at most
+    # MAX_CHUNK_BYTES) and uint16 channel ids, as the indexed path gives them: 10 bytes a
+    # record where int64 took 24
+    offs, owners, lens = array('i'), array('H'), array('i')
     unpack = struct.unpack_from
     a = 0
     while a < usize:
@@ -1226,8 +1229,8 @@ def _walked_records(plain: bytes, usize: int) -> tuple[np.ndarray, np.ndarray, n
             owners.append(unpack('<H', plain, a + 9)[0])
             lens.append(rl)
         a += 9 + rl
-    return (np.frombuffer(offs, dtype=np.int64), np.frombuffer(owners, dtype=np.int64),
-            np.frombuffer(lens, dtype=np.int64))
+    return (np.frombuffer(offs, dtype=np.int32), np.frombuffer(owners, dtype=np.uint16),
+            np.frombuffer(lens, dtype=np.int32))
 
 
 def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]],
