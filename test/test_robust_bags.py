@@ -231,10 +231,12 @@ def _estimate_cases(tmp: Path, est: Path) -> dict[str, tuple[Path, str]]:
     return out
 
 
-#: one job, in a fork of the child or in a fresh process of its own: an alarm after 30 s,
+#: one job, in a fork of the child or in a fresh process of its own: 3 GiB of address space
+#: (set where this code starts, so once in the child for its forks), an alarm after 30 s,
 #: an audit hook recording every file opened under ``root``, the row written to ``path``
 _JOB = textwrap.dedent('''
     import contextlib, io, json, os, resource, signal, sys, time, traceback
+    resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))   # (a fork inherits it)
 
     def run_job(job, path, root, fresh):
         signal.alarm(30)                       # SIGALRM ends the job, even in C code
@@ -284,20 +286,17 @@ _JOB = textwrap.dedent('''
 
 #: a job in a fresh process: ``python -c _FRESH JOB ROW ROOT``
 _FRESH = _JOB + textwrap.dedent('''
-    import resource
-    resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
     run_job(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], True)
 ''')
 
 #: runs in the child: each job through cli.main (or ReplaySource) in a fork of its own, or
 #: (``fresh``) in a fresh process, as a user runs it; two at a time
 _CHILD = _JOB + textwrap.dedent('''
-    resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot
     from sandwich_estimator import bags, cli
-    from sandwich_estimator.ros import replay_node
+    from sandwich_estimator.ros import replay_node  # noqa: F401  (loaded once, for the forks)
     cli._load_commands()
     bags.typestore()
     PARALLEL = 2                               # jobs at a time
