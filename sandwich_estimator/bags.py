@@ -859,6 +859,7 @@ class JointStream:
                 first = None
                 while block is not None:
                     yield block
+                    block = None        # not held while the next chunk is decompressed
                     if not self.parser.verify():
                         msg = 'a payload template disagrees with the typestore'
                         raise _FastReadUnsupported(msg)
@@ -3362,10 +3363,17 @@ def _sub_blocks(blocks: Iterator[JointBlock], most: int) -> Iterator[JointBlock]
         n = len(blk)
         if n <= most:
             yield blk
+            del blk
             continue
-        for a in range(0, n, most):
+        # the last piece yielded is the caller's, but its base arrays go with ``blk``:
+        # neither is held while the next block is read (a chunk decompressed)
+        last = (n - 1) // most * most
+        for a in range(0, last, most):
             yield JointBlock(*(f[a:a + most] for f in blk))
+        tail = JointBlock(*(f[last:].copy() for f in blk))
         del blk
+        yield tail
+        del tail
 
 
 def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: SandwichModel,
@@ -3458,8 +3466,11 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
                 write(meta, batches)
             del early, first_block        # memory is one block's
             for blk in blocks:
-                for meta, batches in feed(blk):
+                done = feed(blk)
+                del blk               # not held while the next block is read
+                for meta, batches in done:
                     write(meta, batches)
+                del done
             for meta, batches in runner.drain():
                 write(meta, batches)
             pipes = runner.finish()

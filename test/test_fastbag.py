@@ -643,6 +643,42 @@ def test_a_large_input_is_estimated_a_chunk_at_a_time_with_the_same_messages(
                 c.uncompressed_size
 
 
+@pytest.mark.parametrize('lean', [True, False])
+def test_no_earlier_block_is_held_while_the_next_chunk_is_read(tmp_path: Path, monkeypatch: Any,
+                                                               lean: bool) -> None:
+    """``sandwich estimate`` holds one block of samples: when a chunk is read (decompressed),
+    no array of an earlier block is alive (JointStream, the lean path's sub-blocks, the
+    feeding loop), lean (sub-blocks of FEED_ROWS) or a chunk per block."""
+    import weakref
+
+    src = tmp_path / 'exp'
+    bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=16000)
+    if not lean:
+        monkeypatch.setattr(bags, 'LEAN_INPUT_BYTES', 0)
+    assert bags._lean(src) is lean
+    alive: list[weakref.ref[np.ndarray]] = []
+    held: list[int] = []                  # per chunk read: earlier blocks' arrays alive
+    parse = bags.JointStream._parse
+    payloads = bags._mcap_payloads
+
+    def spy_parse(self: Any, *args: Any) -> bags.JointBlock:
+        blk = parse(self, *args)
+        alive.extend(weakref.ref(f) for f in blk)
+        return blk
+
+    def spy_payloads(*args: Any, **kw: Any) -> Any:
+        for item in payloads(*args, **kw):
+            held.append(sum(r() is not None for r in alive))
+            yield item
+            item = None
+    monkeypatch.setattr(bags.JointStream, '_parse', spy_parse)
+    monkeypatch.setattr(bags, '_mcap_payloads', spy_payloads)
+    bags.estimate_bag(src, tmp_path / 'out', model=load_model('xaxis'), filters=['mkf'],
+                      parallel=False)
+    assert len(held) > 2                  # several input chunks
+    assert held == [0] * len(held)
+
+
 def test_estimate_writes_the_reference_messages_for_dirty_input(tmp_path: Path) -> None:
     stamps, u, v = _dirty_samples(2500, seed=5)
     src = _joint_bag(tmp_path / 'dirty', stamps, u, v, logs=BASE + T_NS * np.arange(2500))
