@@ -1098,7 +1098,7 @@ def _mcap_payloads_many(path: Path, names: Sequence[str], msgtypes: Collection[s
                     here = {t: ids for t, (ids, offsets) in groups.items()
                             if chunk.chunk_start_offset in offsets}
                     yield _chunk_split(f, chunk, here, walked)
-    except _FastReadUnsupported:
+    except (_FastReadUnsupported, BagError):      # (a BagError is an OSError)
         raise
     except _reader_errors() as err:               # zlib.error among them
         raise _FastReadUnsupported(str(err)) from err
@@ -1283,9 +1283,17 @@ def _chunk_split(f: Any, chunk: Any, groups: Mapping[Any, set[int]],
             mine |= owner == cid
         g_off, g_len = off[mine], rlen[mine]
         logs = _u64(raw, g_off + 15).astype(np.int64) if g_off.size else np.zeros(0, dtype=np.int64)
-        # as rosbags: [message_start_time, message_end_time + 1) of the chunk's index entry
-        keep = (logs >= chunk.message_start_time) & (logs <= chunk.message_end_time)
-        g_off, g_len, logs = g_off[keep], g_len[keep], logs[keep]
+        # rosbags reads [message_start_time, message_end_time + 1) of the chunk's index
+        # entry, which holds every message of an intact chunk (its earliest and latest log
+        # time): a message outside it is damage, and rosbags would leave it out, so the
+        # topic would read short of its count.  Refused here, as soon as it is read, rather
+        # than after the whole bag has been estimated.
+        outside = (logs < chunk.message_start_time) | (logs > chunk.message_end_time)
+        if outside.any():
+            msg = (f'{f.name}: {int(np.count_nonzero(outside))} of the {int(logs.shape[0])} '
+                   f'messages on {key} in the chunk at byte {chunk.chunk_start_offset} have '
+                   f'log times outside the chunk\'s own range: the bag is damaged')
+            raise BagError(msg)
         order = np.argsort(logs, kind='stable')   # by log time, ties in file order
         g_off, g_len, logs = g_off[order], g_len[order], logs[order]
         out[key] = (raw, g_off.astype(np.int64) + cdr.MESSAGE_HEADER,

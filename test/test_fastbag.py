@@ -10,6 +10,7 @@ No rclpy here.
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections import Counter
 from pathlib import Path
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 import yaml
 
-from sandwich_estimator import bags, cdr, cloop, fast
+from sandwich_estimator import bags, cdr, cli, cloop, fast
 from sandwich_estimator.filters import FilterConfig
 from sandwich_estimator.model import load_model
 from sandwich_estimator.pipeline import (
@@ -388,6 +389,58 @@ def test_a_damaged_index_half_way_through_is_walked_and_estimated_as_the_referen
     assert stream.used_fast and stream.walked == [offset]
     assert len(assert_reads_like_reference(mcap)) == N
     _estimate_both(mcap, tmp_path, 'walked', filters=['mkf'])
+
+
+def _narrow_chunk_range(mcap: Path, chunk: int) -> int:
+    """Damage the summary's index entry of ``chunk`` so that its time range ends one
+    nanosecond before its last message; the chunk's file offset."""
+    from mcap.reader import make_reader
+
+    data = bytearray(mcap.read_bytes())
+    with open(mcap, 'rb') as f:
+        summary = make_reader(f).get_summary()
+    ci = summary.chunk_indexes[chunk]
+    pos = 8
+    while pos < len(data) - 8:                 # the chunk index record of that chunk
+        op, length = struct.unpack_from('<BQ', data, pos)
+        if op == 0x08 and struct.unpack_from('<Q', data, pos + 25)[0] == ci.chunk_start_offset:
+            struct.pack_into('<Q', data, pos + 17, ci.message_end_time - 1)
+            break
+        pos += 9 + length
+    else:
+        raise AssertionError('no chunk index record')
+    mcap.write_bytes(bytes(data))
+    return int(ci.chunk_start_offset)
+
+
+def test_a_message_outside_its_chunks_range_refuses_the_bag_when_that_chunk_is_read(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """rosbags leaves out a message whose log time lies outside its chunk's range (damage:
+    an intact chunk's range is its messages' earliest and latest), so the topic reads
+    short of its count: refused when that chunk is read, not after the whole bag has been
+    estimated; the rosbags path refuses it too, on the count."""
+    N = 3000
+    mcap = _mcap_file(tmp_path / 'b.mcap', [
+        _js(BASE + k * T_NS, velocity=[1e-4 * k], effort=[0.01 * k]) for k in range(N)],
+        [BASE + k * T_NS for k in range(N)], chunk_size=60_000)
+    offset = _narrow_chunk_range(mcap, 2)
+    want = (rf'b\.mcap: 1 of the \d+ messages on /joint_states in the chunk at byte {offset} '
+            r"have log times outside the chunk's own range: the bag is damaged")
+    given = 0
+    stream = bags.JointStream(mcap, bags.bag_info(mcap), '/joint_states')
+    with pytest.raises(bags.BagError, match=want):
+        for _ in stream.blocks():
+            given += 1
+    assert given == 2                     # the two chunks before it
+    with pytest.raises(bags.BagError, match=want):
+        list(bags.iter_raw(mcap))
+    with pytest.raises(bags.BagError, match=f'messages read: {N - 1} of the {N} listed'):
+        list(bags.iter_raw(mcap, fast=False))
+    capsys.readouterr()
+    assert cli.main(['estimate', str(mcap), '--out', str(tmp_path / 'est'), '--quiet']) == 2
+    [line] = [x for x in capsys.readouterr().err.splitlines() if x.startswith('ERROR')]
+    assert re.search(want, line) and 'Traceback' not in line
+    assert not (tmp_path / 'est').exists()
 
 
 def test_a_refusal_half_way_through_reads_and_estimates_the_bag_again_through_rosbags(
