@@ -620,21 +620,14 @@ def test_memory_of_a_refusal_is_under_twice_the_input(results) -> None:
     assert not over, over
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    'under the limit in most runs, not in all: measured 2026-12-15 in fresh processes, as a '
-    'user runs the command (a fork is no measure of it: the docstring), after the lean heap of '
-    'small commands, output chunks compressed in the calling thread and narrower index arrays. '
-    'In a fresh install, as in CI: over in 2 of 6 runs of this file, at 1.03-1.04 of twice '
-    'the input, both times estimate of the bag whose flipped byte lands in a payload (the fast '
-    'reader refuses mid-way and the bag is read again through the typestore); the largest case '
-    'of the other runs at 0.90-0.95. In the development venv: under in 10 of 10, the largest '
-    'at 0.91-0.98. Not strict, so that neither outcome fails the run. What is left is one '
-    'decompressed input chunk, 1 MiB (rosbags and rosbag2 write chunks of about 1 MiB; a zstd '
-    'frame of one segment needs its whole chunk to decompress), where the 700-sample baseline '
-    "holds 0.2 MiB, with its compressed copy, evaluate's truth arrays, and where glibc puts "
-    'them (doc/limits.md)'))
 def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
-    """The good .mcap and the flipped bags (read whole, or refused after reading)."""
+    """The good .mcap and the flipped bags (read whole, or refused after reading).
+
+    Little margin, measured 2026-12-15 in fresh processes: the largest case of each run at
+    0.80-0.96 of twice the input over 14 runs in a fresh install, 0.83-0.97 over 3 in the
+    development venv; the same command varies by up to 0.1 of it from run to run (address
+    space randomisation). What is left is one decompressed 1 MiB input chunk and its
+    compressed copy (doc/limits.md)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
             and not k.startswith('baseline') and (r['rc'] == 0 or _flipped(k))]
     assert read
