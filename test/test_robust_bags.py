@@ -10,11 +10,11 @@ address space limited to 3 GiB and ended by an alarm after 30 s, an audit hook r
 every file opened, two jobs at a time; it reports exit code, output, time and peak resident
 memory (``ru_maxrss``; ``VmHWM`` in a fresh process).  A case whose bag may be read whole
 (the good .mcap, the flipped bytes) runs instead in a fresh process, as ``sandwich …`` runs
-(against a baseline run the same way): a fork's peak is not the command's memory.  It starts
-from the parent's heap, whose free space absorbs what the job allocates (the same estimate
-measured +0.0 and +2.4 MiB above its baseline, by what the parent had run before), and it
-counts a page of library code only once the fork itself runs it (evaluate: 1.0 MiB of
-libcrypto's, touched by one hash).
+(against a baseline run the same way, the median of three runs): a fork's peak is not the
+command's memory.  It starts from the parent's heap, whose free space absorbs what the job
+allocates (the same estimate measured +0.0 and +2.4 MiB above its baseline, by what the
+parent had run before), and it counts a page of library code only once the fork itself
+runs it (evaluate: 1.0 MiB of libcrypto's, touched by one hash).
 
 The cases: a bag written as rosbags and recorder_node write it (6000 samples, ≈ 0.8 MB,
 zstd chunks without CRC) cut at 10 points of its record structure, with 10 single-byte
@@ -61,6 +61,11 @@ ESTIMATE_ENTRY_POINTS = ('evaluate_estimate', 'plot')
 FLIPS_THROUGH = {'identify': 3, 'evaluate': 4}
 PLOT_FLIPS = 1              #: flipped estimate bags also plotted (≈ 2 s each)
 PAYLOAD_FLIPS = 4           #: joint_states values damaged (uncompressed bag)
+#: runs of each baseline in fresh processes, their median the baseline: one run's peak
+#: varies by up to ±150 kB (address-space randomisation, the page cache's state of the
+#: libraries), and a single low one had put every case of its run 0.1-0.15 of the limit
+#: higher (2026-12-15: 1.07 where the other runs of the same clone gave 0.91-0.97)
+BASELINE_RUNS = 3
 
 
 def _records(data: bytes) -> list[tuple[int, int, int]]:
@@ -393,13 +398,15 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         (outs / f'warm_{entry}').mkdir(parents=True)
     for worker in ('0', 'fresh'):
         for entry in (*ENTRY_POINTS, 'evaluate_estimate', 'plot'):
-            # the baseline: the same command with a small valid bag for the damaged one
+            # the baseline: the same command with a small valid bag for the damaged one; in
+            # fresh processes BASELINE_RUNS of it (their median is the baseline)
             case = small_est if entry in ('evaluate_estimate', 'plot') else small
-            jid = f'baseline{worker}/{entry}'
-            o = outs / f'baseline{worker}_{entry}'
-            argv, reads = _argv(entry, case, o, good, small_est)
-            jobs.append({'id': jid, 'argv': argv, 'fresh': worker == 'fresh'})
-            meta[jid] = {'reads': reads, 'out': o, 'worker': worker, 'case': case}
+            for run in range(BASELINE_RUNS if worker == 'fresh' else 1):
+                jid = f'baseline{worker}/{entry}' if not run else f'baseline{worker}#{run}/{entry}'
+                o = outs / f'baseline{worker}_{entry}' / str(run)
+                argv, reads = _argv(entry, case, o, good, small_est)
+                jobs.append({'id': jid, 'argv': argv, 'fresh': worker == 'fresh'})
+                meta[jid] = {'reads': reads, 'out': o, 'worker': worker, 'case': case}
     for group, entries in ((cases, ENTRY_POINTS), (ecases, ESTIMATE_ENTRY_POINTS),
                            (pcases, ('estimate', 'evaluate'))):
         for name, (case, want) in group.items():
@@ -435,6 +442,12 @@ def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     for jid, row in rows.items():
         if jid.startswith('baseline'):
             assert row['rc'] == 0, row
+    for entry in (*ENTRY_POINTS, 'evaluate_estimate', 'plot'):
+        runs = [rows[f'baselinefresh/{entry}']] + [rows[f'baselinefresh#{r}/{entry}']
+                                                   for r in range(1, BASELINE_RUNS)]
+        peaks = sorted(r['maxrss_kb'] for r in runs)
+        runs[0]['maxrss_runs'] = peaks
+        runs[0]['maxrss_kb'] = peaks[len(peaks) // 2]
     rows['_tmp'] = tmp
     if os.environ.get('ROBUST_BAGS_DUMP'):
         Path(os.environ['ROBUST_BAGS_DUMP']).write_text(json.dumps(
