@@ -3470,17 +3470,20 @@ def _estimate_bulk(source: Path, out: Path, info: BagInfo, name: str, model: San
                 if len(ref):
                     last_stamp = max(last_stamp, int(logs.max()))
 
-            for meta, batches in early:
-                write(meta, batches)
-            del early, first_block        # memory is one block's
+            def write_all(done: list[tuple[Any, list[Batch]]]) -> None:
+                """Write the finished blocks, each let go once written (no loop variable
+                keeps the last one while the next block is read)."""
+                done.reverse()
+                while done:
+                    write(*done.pop())
+
+            write_all(early)
+            del first_block               # memory is one block's
             for blk in blocks:
                 done = feed(blk)
                 del blk               # not held while the next block is read
-                for meta, batches in done:
-                    write(meta, batches)
-                del done
-            for meta, batches in runner.drain():
-                write(meta, batches)
+                write_all(done)
+            write_all(runner.drain())
             pipes = runner.finish()
             if smooth:
                 sm = {ns: p.trace.smoothed() for ns, p in pipes.items()}
