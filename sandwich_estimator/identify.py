@@ -919,14 +919,23 @@ def _nll(nu: np.ndarray, S: np.ndarray) -> float:
     return value if math.isfinite(value) else math.inf
 
 
+#: the starts of :func:`estimate_noise`, as multiples of its ``scale``
+NOISE_STARTS = (1.0, 1e-2)
+
+
 def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: float,
                    max_iter: int = 12) -> NoiseEstimate:
     """Q = blockdiag(q1 I, q2 I) and R maximising the likelihood of the MKF innovations
     (x̂0 = 0, P0 = 10⁶ I) on u, y, by Fisher scoring on x = ln (q1, q2, r) from
-    q1 = scale/10, q2 = r = scale: with ∂ν, ∂S by finite differences (h = 10⁻³),
+    q1 = s/10, q2 = r = s for each s = ``scale`` × :data:`NOISE_STARTS` (the best kept):
+    with ∂ν, ∂S by finite differences (h = 10⁻³),
 
         g = Σ ν/S ∂ν + ½ (1/S − ν²/S²) ∂S,   F = Σ ∂ν ∂νᵀ/S + ½ ∂S ∂Sᵀ/S²,
         (F + λ diag F) δ = −g,  accepted if −ln L falls (else λ grows).
+
+    The likelihood is not concave in x: from ``scale`` alone (the equation error's
+    variance) the scoring stalled 760 nats short on xaxis_high_noise, above even the
+    likelihood at the simulation's own noise levels; from a hundredth of it, it did not.
     """
     n1, n2 = p.n1, p.n2
     scale = max(scale, 1e-300)
@@ -945,49 +954,61 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
         nu, S = nu[WARMUP:], S[WARMUP:]
         return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
 
-    x = np.log([scale * 0.1, scale, scale])
-    cur = run(x)
-    if cur is None:
+    def climb(x: np.ndarray, cur: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, float]:
+        best = _nll(*cur)
+        lam = 1e-2
+        h = 1e-3
+        for _ in range(max_iter):
+            nu, S = cur
+            gain = 0.0
+            dnu = np.empty((nu.shape[0], 3))
+            dS = np.empty((nu.shape[0], 3))
+            for i in range(3):
+                d = np.zeros(3)
+                d[i] = h
+                out = run(x + d)
+                if out is None:
+                    dnu[:, i] = 0.0
+                    dS[:, i] = 0.0
+                    continue
+                dnu[:, i] = (out[0] - nu) / h
+                dS[:, i] = (out[1] - S) / h
+            g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)   # ∂(−ln L)/∂x
+            a = dnu / np.sqrt(S)[:, None]
+            b = dS / S[:, None]
+            F = a.T @ a + 0.5 * b.T @ b                                        # Fisher information
+            improved = False
+            for _ in range(8):
+                step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
+                step = np.clip(step, -3.0, 3.0)
+                trial = np.clip(x + step, lo, hi)
+                out = run(trial)
+                value = _nll(*out) if out is not None else math.inf
+                if out is not None and value < best:
+                    gain = best - value
+                    x, cur, best = trial, out, value
+                    lam = max(lam / 4.0, 1e-6)
+                    improved = True
+                    break
+                lam *= 8.0
+            if not improved or gain < 1e-3:
+                break
+        return x, best
+
+    found: tuple[np.ndarray, float] | None = None
+    for factor in NOISE_STARTS:
+        s0 = scale * factor
+        x0 = np.log([s0 * 0.1, s0, s0])
+        cur = run(x0)
+        if cur is None:
+            continue
+        x, value = climb(x0, cur)
+        if found is None or value < found[1]:
+            found = (x, value)
+    if found is None:
         msg = 'the MKF with the identified model diverges on the training data'
         raise IdentifyError(msg)
-    best = _nll(*cur)
-    lam = 1e-2
-    h = 1e-3
-    for _ in range(max_iter):
-        nu, S = cur
-        gain = 0.0
-        dnu = np.empty((nu.shape[0], 3))
-        dS = np.empty((nu.shape[0], 3))
-        for i in range(3):
-            d = np.zeros(3)
-            d[i] = h
-            out = run(x + d)
-            if out is None:
-                dnu[:, i] = 0.0
-                dS[:, i] = 0.0
-                continue
-            dnu[:, i] = (out[0] - nu) / h
-            dS[:, i] = (out[1] - S) / h
-        g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)   # ∂(−ln L)/∂x
-        a = dnu / np.sqrt(S)[:, None]
-        b = dS / S[:, None]
-        F = a.T @ a + 0.5 * b.T @ b                                        # Fisher information
-        improved = False
-        for _ in range(8):
-            step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
-            step = np.clip(step, -3.0, 3.0)
-            trial = np.clip(x + step, lo, hi)
-            out = run(trial)
-            value = _nll(*out) if out is not None else math.inf
-            if out is not None and value < best:
-                gain = best - value
-                x, cur, best = trial, out, value
-                lam = max(lam / 4.0, 1e-6)
-                improved = True
-                break
-            lam *= 8.0
-        if not improved or gain < 1e-3:
-            break
+    x, best = found
     q1, q2, r = (float(v) for v in np.exp(x))
     return NoiseEstimate(q1, q2, r, best, evals)
 

@@ -381,6 +381,24 @@ def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:
         free.cost, rel=1e-3)                             # at the truth's gain: as free
 
 
+@pytest.mark.parametrize('name', ['xaxis_low_noise', 'xaxis_square_sine', 'xaxis_high_noise'])
+def test_the_noise_fit_is_at_least_as_likely_as_the_simulations_own_noise(
+        identified: Any, name: str) -> None:
+    """The X-axis bags were simulated with Q = q I and R = r, a point of the family
+    blockdiag(q1 I, q2 I), R that :func:`estimate_noise` searches, so its maximum of the
+    MKF likelihood (with the identified dynamics) can be no lower than there. From the
+    equation error's variance alone the scoring stalled on xaxis_high_noise at −ln L =
+    −1638.9 against −1715.9 at (q, r) = (10⁻³, 10⁻²); from two starts it reaches −2401.0."""
+    c = identified(name)
+    n = c.n_train
+    truth = normalise(c.truth).model
+    q, r = float(truth.Q[0, 0]), float(truth.R)
+    assert np.allclose(truth.Q, q * np.eye(truth.n))               # in the family
+    at_truth = ident_mod.mkf_nll(c.model.with_noise(Q=truth.Q, R=r), c.u[:n], c.y[:n])
+    fitted = ident_mod.mkf_nll(c.model, c.u[:n], c.y[:n])
+    assert fitted <= at_truth, (fitted, at_truth)
+
+
 def test_the_model_file_is_normalised_and_loads(identified: Any) -> None:
     m = identified('xaxis_low_noise').model
     assert m.backlash.m1 == 1.0 and m.B22[0] == 1.0
