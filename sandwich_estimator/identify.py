@@ -29,7 +29,10 @@ direction (o, D1, D2 and so v scaled together, which B22[0] = 1 determines least
 Where the search still runs away along that direction (L2's numerator past
 :data:`DEGENERATE_SPLIT`, ô ≈ 0), :func:`split_profile` holds L1's DC gain at a grid of
 values and keeps the lowest criterion, with a warning giving the band of gains it cannot
-tell apart.
+tell apart. The criterion can have several minima along the split, equally low within the
+noise; :func:`select_split` refines from the model rescaled along it and keeps the minimum
+whose ``imm`` innovations are the most likely (the ``imm`` filters the zone consistently,
+so its likelihood counts L1's process noise, which the equation error leaves out).
 
 **Noise.** The equation error is the maximum-likelihood criterion when the noise enters
 L2 (process noise, the output noise coloured by L2's poles). When the output noise is
@@ -52,8 +55,10 @@ are not dropped: the dynamics need a gap-free record; cut it with ``--start``/``
 split (o, D and v scaled together against L2's one-step gain), which a record pins only
 as well as it pins L2's fast dynamics against its slow ones: for the X axis (4200
 training samples) to about ±3 % at the low noise level, while at the middle level the
-criterion is flat along that direction (D −33 … −66 % on four seeds of five, equal cost
-to 10⁻⁴). The MKF's second L2 state x22 = ŷ[k+1] − v[k] moves with the same direction,
+criterion is flat along that direction (its lowest minimum had D −33 … −37 % on four
+seeds of five, another within 0.5 % D −8 … −12 %: :func:`select_split` tells them apart
+by the ``imm``'s likelihood, and at high noise D is still −39 … −83 %; doc/limits.md has
+the figures per row and seed). The MKF's second L2 state x22 = ŷ[k+1] − v[k] moves with the same direction,
 so the MKF with an identified model usually trails the true model's on x22 (x21, the
 velocity, fares better: 0.94 … 1.3× on the shipped bags).
 """
@@ -61,6 +66,7 @@ velocity, fares better: 0.94 … 1.3× on the shipped bags).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import time
@@ -899,8 +905,14 @@ class NoiseEstimate(NamedTuple):
         return np.diag([self.q1] * n1 + [self.q2] * n2)
 
 
-def _mkf_innovations(model: SandwichModel, u: np.ndarray, y: np.ndarray
+def _mkf_innovations(model: SandwichModel, u: np.ndarray, y: np.ndarray, kind: str = 'mkf'
                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The innovations ν, S of the ``mkf`` (or the ``imm``: its collapsed ν, S) on u, y."""
+    if kind == 'imm':
+        from .imm import IMMEstimator
+
+        run = IMMEstimator(model).run(u, y)
+        return run.innovation, run.innovation_var
     from .filters import SwitchedKalmanFilter
 
     res = SwitchedKalmanFilter(model, 'mkf').run(u, y)
@@ -924,14 +936,18 @@ NOISE_STARTS = (1.0, 1e-2)
 
 
 def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: float,
-                   max_iter: int = 12) -> NoiseEstimate:
+                   max_iter: int = 12, kind: str = 'mkf',
+                   start: NoiseEstimate | None = None) -> NoiseEstimate:
     """Q = blockdiag(q1 I, q2 I) and R maximising the likelihood of the MKF innovations
+    (``kind='imm'``: the imm's, see :func:`select_split`)
     (x̂0 = 0, P0 = 10⁶ I) on u, y, by Fisher scoring on x = ln (q1, q2, r) from
     q1 = s/10, q2 = r = s for each s = ``scale`` × :data:`NOISE_STARTS` (the best kept):
     with ∂ν, ∂S by finite differences (h = 10⁻³),
 
         g = Σ ν/S ∂ν + ½ (1/S − ν²/S²) ∂S,   F = Σ ∂ν ∂νᵀ/S + ½ ∂S ∂Sᵀ/S²,
         (F + λ diag F) δ = −g,  accepted if −ln L falls (else λ grows).
+
+    ``start``: climb from that estimate's (q1, q2, r) instead of the first start.
 
     The likelihood is not concave in x: from ``scale`` alone (the equation error's
     variance) the scoring stalled 760 nats short on xaxis_high_noise, above even the
@@ -950,7 +966,7 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
             model = p.to_model(Q=np.diag([q1] * n1 + [q2] * n2), R=float(r))
         except ModelError:
             return None
-        nu, S = _mkf_innovations(model, u, y)
+        nu, S = _mkf_innovations(model, u, y, kind)
         nu, S = nu[WARMUP:], S[WARMUP:]
         return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
 
@@ -996,9 +1012,10 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
         return x, best
 
     found: tuple[np.ndarray, float] | None = None
-    for factor in NOISE_STARTS:
-        s0 = scale * factor
-        x0 = np.log([s0 * 0.1, s0, s0])
+    starts = [np.log([scale * f * 0.1, scale * f, scale * f]) for f in NOISE_STARTS]
+    if start is not None:                    # that estimate's point instead of the first
+        starts[0] = np.clip(np.log(np.maximum([start.q1, start.q2, start.r], 1e-300)), lo, hi)
+    for x0 in starts:
         cur = run(x0)
         if cur is None:
             continue
@@ -1006,11 +1023,107 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
         if found is None or value < found[1]:
             found = (x, value)
     if found is None:
-        msg = 'the MKF with the identified model diverges on the training data'
+        msg = f'the {kind.upper()} with the identified model diverges on the training data'
         raise IdentifyError(msg)
     x, best = found
     q1, q2, r = (float(v) for v in np.exp(x))
     return NoiseEstimate(q1, q2, r, best, evals)
+
+
+# --------------------------------------------------------------------------- the split
+
+#: L1's DC gain held at these multiples of the criterion's own, for :func:`split_candidates`
+SPLIT_FACTORS = (0.6, 0.8, 1.25, 1.5, 1.8)
+#: candidates whose L1 gains differ by less than this (relative) are the same minimum
+SPLIT_DISTINCT = 0.02
+#: another minimum replaces the criterion's own if its imm −ln L is lower by more (nats)
+SPLIT_MARGIN = 5.0
+
+
+def split_candidates(fit: Fit, u: np.ndarray, y: np.ndarray, *,
+                     tick: Callable[[], None] | None = None) -> list[Fit]:
+    """The local minima of the equation error along the gain split near ``fit``.
+
+    ``fit`` first; then, for each of :data:`SPLIT_FACTORS`, its model rescaled along the
+    split (:func:`_scaled`) and refined with L1's DC gain held at that multiple of its own
+    (60 steps), then freely (100 steps). A minimum is kept if it is stable, not degenerate,
+    and new (its L1 gain :data:`SPLIT_DISTINCT` from every kept one's). ``tick`` is called
+    after each factor.
+    """
+    out = [fit]
+    p = fit.params
+    g0 = l1_gain(p)
+    for f in SPLIT_FACTORS:
+        try:
+            held = refine_projected(_scaled(p, f), u, y, max_iter=60, gain=f * g0)
+            free = refine_projected(held.params, u, y, max_iter=100)
+        except IdentifyError:
+            free = None
+        if free is not None:
+            q = free.params
+            if (_stable(q.a2) and not degenerate(q)
+                    and all(abs(l1_gain(q) / l1_gain(c.params) - 1.0) > SPLIT_DISTINCT
+                            for c in out)):
+                out.append(free)
+        if tick is not None:
+            tick()
+    return out
+
+
+class SplitChoice(NamedTuple):
+    """What :func:`select_split` found."""
+
+    fit: Fit                     #: the kept candidate
+    noise: NoiseEstimate         #: its MKF noise fit (:func:`estimate_noise`)
+    kept: int                    #: its index in ``scores`` (0: the criterion's own)
+    scores: list[tuple[float, float, float]]   #: (L1 gain, equation error, imm −ln L)
+
+
+def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
+                 tick: Callable[[], None] | None = None) -> SplitChoice:
+    """Among the equation error's minima along the gain split (:func:`split_candidates`),
+    the one whose ``imm`` innovations are the most likely on u, y.
+
+    The equation error cannot tell those minima apart: on the X axis at the middle noise
+    level (seeds 1–4) its lowest had D −33 … −37 % and the MKF 4.6–5.4× the true model's,
+    while another minimum 0.004–0.5 % higher had D −8 … −12 % and 0.95–1.31×. The ``imm``
+    filters the backlash's zone consistently (issue 7), so its likelihood is that of the
+    model, L1's process noise included, which the equation error leaves out; it preferred
+    the second on each of those seeds, by 14–28 nats. Each candidate's noise is fitted for
+    the ``imm`` (:func:`estimate_noise` ``kind='imm'``, from its MKF fit, which is kept for
+    the model file). Another candidate replaces the criterion's own only if its −ln L is
+    lower by more than :data:`SPLIT_MARGIN`. Over the 40 test records (8 rows, seeds 0–4)
+    the four switches above won by 14–28 nats; the candidates ahead by less (0.3–3.9 nats,
+    on four other records) were no better, or worse (motor1_load3 low, seed 4: 5.9×
+    against the criterion's 2.2×); paper_sim seed 3 switched, by 24 nats, to no effect
+    (D1 −100 % either way). ``tick`` is called after each factor and each candidate
+    scored.
+    """
+    cands = split_candidates(fit, u, y, tick=tick)
+    scores: list[tuple[float, float, float]] = []
+    noises: list[NoiseEstimate | None] = []
+    for i, c in enumerate(cands):
+        try:
+            mk: NoiseEstimate | None = estimate_noise(c.params, u, y, scale=scale)
+        except IdentifyError:
+            if i == 0:                       # the MKF diverges with the criterion's own model
+                raise
+            mk = None
+        value = math.inf
+        if mk is not None:
+            with contextlib.suppress(IdentifyError):
+                value = estimate_noise(c.params, u, y, scale=scale, kind='imm', start=mk).nll
+        scores.append((l1_gain(c.params), c.cost, value))
+        noises.append(mk)
+        if tick is not None:
+            tick()
+    kept = 0
+    best = min(range(len(cands)), key=lambda i: scores[i][2])
+    if math.isfinite(scores[0][2]) and scores[best][2] < scores[0][2] - SPLIT_MARGIN:
+        kept = best
+    noise = noises[kept]
+    assert noise is not None
+    return SplitChoice(cands[kept], noise, kept, scores)
 
 
 # --------------------------------------------------------------------------- the record
@@ -1185,8 +1298,29 @@ class Identification:
              f'(RMSE {self.val_rmse:.4g}, std(y) {self.val_rmse / self.val_nrmse:.4g})'),
             (f'noise (MKF innovation likelihood, training): Q = blockdiag({nz.q1:.4g}·I{n1}, '
              f'{nz.q2:.4g}·I{n2}), R = {nz.r:.4g}; MKF mean NIS on validation {self.val_nis:.3f}'),
+            *self._split_lines(),
             *(f'WARNING: {w}' for w in self.warnings),
         ]
+
+    def _split_lines(self) -> list[str]:
+        scores = self.extra.get('split_scores')
+        if not scores:
+            return []
+        kept = int(self.extra.get('split_kept', 0))
+        gains = ', '.join(f'{g:.3g}' for g, _, _ in sorted(scores))
+        others = [(v, g) for i, (g, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
+        lead = ''
+        if others:
+            v, g = min(others)
+            d = v - scores[kept][2]
+            lead = (f', by {d:.1f} nats over the next' if d >= 0 else
+                    f' ({g:.3g} is {-d:.1f} nats ahead, within the {SPLIT_MARGIN:g} a switch needs)')
+        lowest = min(range(len(scores)), key=lambda i: scores[i][1])
+        line = (f'gain split: {len(scores)} minim{"a" if len(scores) > 1 else "um"} of the '
+                f"criterion along it (L1's DC gain {gains}); the imm's innovation likelihood "
+                f'keeps {scores[kept][0]:.3g}{lead} (the criterion\'s lowest: '
+                f'{scores[lowest][0]:.3g})')
+        return [line]
 
 
 def _fmt_root(z: complex) -> str:
@@ -1258,13 +1392,23 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         msg = (f'the identified L2 is unstable (poles {np.roots(np.concatenate([[1.0], p.a2]))}): '
                f'the record does not fit a sandwich of orders {n1} {n2}')
         raise IdentifyError(msg)
+    choice: SplitChoice | None = None
+    scale = max(float(np.var(chosen.eps[WARMUP:])), 1e-12 * float(np.var(yt)))
+    if not degenerate(p):
+        total += 2 * len(SPLIT_FACTORS) + 1
+        choice = select_split(chosen, ut, yt, scale=scale, tick=tick)
+        for _ in range(len(SPLIT_FACTORS) + 1 - len(choice.scores)):
+            tick()                           # the minima found again: nothing to score
+        if choice.kept:
+            chosen, kind = choice.fit, 'equation'
+            p = chosen.params
     r = respond(p, ut)
     if np.count_nonzero(r.zone == 1) < 2 or np.count_nonzero(r.zone == 3) < 2:
         msg = ('the identified backlash input ô never moves through the backlash in both '
                'directions: the backlash is unidentifiable from this record')
         raise IdentifyError(msg)
     eps = chosen.eps[WARMUP:]
-    noise = estimate_noise(p, ut, yt, scale=max(float(np.var(eps)), 1e-12 * float(np.var(yt))))
+    noise = choice.noise if choice is not None else estimate_noise(p, ut, yt, scale=scale)
     tick()
     model = p.to_model(name=name, sample_time=sample_time, velocity_scale=velocity_scale,
                        Q=noise.Q(n1, n2), R=noise.r)
@@ -1282,10 +1426,13 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         c_min = min(c for _, c in profile.gains)
         m = n_train - WARMUP
         near = [g for g, c in profile.gains if 0.5 * m * math.log(c / c_min) <= 1.92]
+        lowest = l1_gain(profile.fit.params)
+        kept = ('(kept)' if choice is None or not choice.kept else
+                f"({l1_gain(p):.3g} kept by the imm's likelihood)")
         warnings.append(
             f"weak gain split: the search first ran away along it (L2's numerator to "
             f'{split0:.3g}, ô ≈ 0); held at {len(profile.gains)} values of L1\'s DC gain, the '
-            f'equation error is lowest near {l1_gain(p):.3g} (kept), but within its 95 % '
+            f'equation error is lowest near {lowest:.3g} {kept}, but within its 95 % '
             f'likelihood-ratio band for gains {min(near):.3g} … {max(near):.3g}: ô, D1, D2 and '
             f"the MKF's x22 = ŷ[k+1] − v[k] are that uncertain (record with less noise or "
             f'more excitation)')
@@ -1307,7 +1454,9 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         val_nis=float(np.mean(run.nis[n_train:])),
         seconds=time.monotonic() - t0,
         extra={'equation_cost': ee.cost, 'armax_cost': armax.cost if armax else math.nan,
-               **({'split_profile': profile.gains} if profile is not None else {})},
+               **({'split_profile': profile.gains} if profile is not None else {}),
+               **({'split_scores': choice.scores, 'split_kept': choice.kept}
+                  if choice is not None else {})},
         warnings=tuple(warnings))
 
 

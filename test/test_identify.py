@@ -5,10 +5,10 @@ The figures (fit within 1.2× of the true model, backlash within 10 % at the low
 noise levels, MKF within 1.2× on the L2 states) are asserted where they hold on these
 records (the shipped bags, and the further models simulated with seed 0 like the bags);
 where they do not, the test is a strict xfail whose reason says how far and why, so it
-fails loudly the day the figure is reached. They are single records: over seeds 1–5 the
-fit held everywhere and the backlash at the low noise level, but at the middle level the
-key-term criterion is flat along the gain-split direction (xaxis: D −33 … −66 %), and the
-MKF ratio, dominated by x22, was above 1.2 on most seeds (see sandwich_estimator.identify).
+fails loudly the day the figure is reached. They are single records: over seeds 0–4 the
+fit held on all 40 records, the backlash within 10 % on 23 of the 30 at the low and
+middle levels, and the MKF ratio, dominated by x22, within 1.2 on 8 of the 40
+(doc/limits.md has them per row and seed).
 """
 
 from __future__ import annotations
@@ -364,6 +364,39 @@ def test_a_degenerate_gain_split_is_warned_of_where_the_profile_cannot_help(
     [w] = res.warnings
     assert w.startswith('degenerate gain split: ') and 'x22' in w
     assert 'split_profile' not in res.extra
+
+
+def test_the_imm_likelihood_picks_among_the_criterions_minima_along_the_split(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The X axis at the middle noise level, seed 2 (the shipped bag's record but for the
+    seed): the equation error's lowest minimum has D −35 % and the MKF 5.0× the true
+    model's; another along the split, 0.2 % higher, has D −9 % and 0.95×, and the imm's
+    innovation likelihood prefers it by about 20 nats. Without the candidates (no
+    factors) ``identify`` keeps the first."""
+    sc = bags.SCENARIOS['xaxis_square_sine']
+    truth = sc.build_model()
+    sim = simulate(truth, excitation_input(truth.excitation, sc.samples), seed=2)
+
+    def run() -> tuple[Any, Any]:
+        res = identify(sim.u, sim.y, 2, 2, sample_time=truth.sample_time,
+                       velocity_scale=truth.velocity_scale)
+        return res, compare_with_truth(res.model, truth, sim.u, sim.y, n_train=res.n_train,
+                                       x_true=sim.x)
+
+    res, comp = run()
+    scores, kept = res.extra['split_scores'], res.extra['split_kept']
+    assert kept != 0 and len(scores) >= 2
+    assert scores[kept][1] > scores[0][1]                     # the criterion's lowest: not it
+    assert scores[kept][2] < scores[0][2] - ident_mod.SPLIT_MARGIN
+    assert max(abs(e) for e in comp.backlash_error.values()) <= 0.10, comp.lines()
+    assert comp.mkf_ratio is not None and comp.mkf_ratio <= 1.2, comp.lines()
+    assert any(line.startswith('gain split: ') for line in res.summary())
+
+    monkeypatch.setattr(ident_mod, 'SPLIT_FACTORS', ())
+    alone, comp_alone = run()
+    assert alone.extra['split_kept'] == 0 and len(alone.extra['split_scores']) == 1
+    assert comp_alone.backlash_error['D1'] < -0.3, comp_alone.lines()
+    assert comp_alone.mkf_ratio is not None and comp_alone.mkf_ratio > 3.0, comp_alone.lines()
 
 
 def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:
