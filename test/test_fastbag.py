@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from _mcap import records
 
 from sandwich_estimator import bags, cdr, cli, cloop, fast
 from sandwich_estimator.filters import FilterConfig
@@ -400,15 +401,9 @@ def _narrow_chunk_range(mcap: Path, chunk: int) -> int:
     with open(mcap, 'rb') as f:
         summary = make_reader(f).get_summary()
     ci = summary.chunk_indexes[chunk]
-    pos = 8
-    while pos < len(data) - 8:                 # the chunk index record of that chunk
-        op, length = struct.unpack_from('<BQ', data, pos)
-        if op == 0x08 and struct.unpack_from('<Q', data, pos + 25)[0] == ci.chunk_start_offset:
-            struct.pack_into('<Q', data, pos + 17, ci.message_end_time - 1)
-            break
-        pos += 9 + length
-    else:
-        raise AssertionError('no chunk index record')
+    [pos] = [p for p, op, _ in records(data)           # the chunk index record of that chunk
+             if op == 0x08 and struct.unpack_from('<Q', data, p + 25)[0] == ci.chunk_start_offset]
+    struct.pack_into('<Q', data, pos + 17, ci.message_end_time - 1)
     mcap.write_bytes(bytes(data))
     return int(ci.chunk_start_offset)
 

@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _mcap import records
 
 from sandwich_estimator import bags
 
@@ -68,20 +69,10 @@ PAYLOAD_FLIPS = 4           #: joint_states values damaged (uncompressed bag)
 BASELINE_RUNS = 3
 
 
-def _records(data: bytes) -> list[tuple[int, int, int]]:
-    """``(offset, opcode, length)`` of the top-level records of an MCAP file."""
-    pos, out = 8, []
-    while pos < len(data) - 8:
-        op, length = struct.unpack_from('<BQ', data, pos)
-        out.append((pos, op, length))
-        pos += 9 + length
-    return out
-
-
 def _cut_points(data: bytes) -> dict[str, int]:
     """Ten places to cut an MCAP file: in the magic, after the header, in and after chunks,
     in a message index, in the summary, in and just before the footer."""
-    recs = _records(data)
+    recs = records(data)
     chunks = [(p, n) for p, op, n in recs if op == 0x06]
     index = next(p for p, op, _ in recs if op == 0x07)
     data_end = next(p for p, op, _ in recs if op == 0x0F)
