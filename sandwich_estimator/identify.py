@@ -905,8 +905,8 @@ class NoiseEstimate(NamedTuple):
         return np.diag([self.q1] * n1 + [self.q2] * n2)
 
 
-def _mkf_innovations(model: SandwichModel, u: np.ndarray, y: np.ndarray, kind: str = 'mkf'
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _innovations(model: SandwichModel, u: np.ndarray, y: np.ndarray, kind: str = 'mkf'
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """The innovations ν, S of the ``mkf`` (or the ``imm``: its collapsed ν, S) on u, y."""
     if kind == 'imm':
         from .imm import IMMEstimator
@@ -921,7 +921,7 @@ def _mkf_innovations(model: SandwichModel, u: np.ndarray, y: np.ndarray, kind: s
 
 def mkf_nll(model: SandwichModel, u: np.ndarray, y: np.ndarray, *, warmup: int = WARMUP) -> float:
     """−ln L = ½ Σ_(k≥warmup) (ν²/S + ln 2πS) of the MKF's innovations ν, S (DESIGN §2)."""
-    nu, S = _mkf_innovations(model, u, y)
+    nu, S = _innovations(model, u, y)
     return _nll(nu[warmup:], S[warmup:])
 
 
@@ -966,7 +966,7 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
             model = p.to_model(Q=np.diag([q1] * n1 + [q2] * n2), R=float(r))
         except ModelError:
             return None
-        nu, S = _mkf_innovations(model, u, y, kind)
+        nu, S = _innovations(model, u, y, kind)
         nu, S = nu[WARMUP:], S[WARMUP:]
         return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
 
