@@ -1076,10 +1076,13 @@ class SplitChoice(NamedTuple):
     fit: Fit                     #: the kept candidate
     noise: NoiseEstimate         #: its MKF noise fit (:func:`estimate_noise`)
     kept: int                    #: its index in ``scores`` (0: the criterion's own)
-    scores: list[tuple[float, float, float]]   #: (L1 gain, equation error, imm −ln L)
+    scores: list[tuple[float, float, float]]   #: (L1 gain, its criterion's cost, imm −ln L)
+    kinds: tuple[str, ...] = ()  #: each candidate's criterion (``equation`` or ``armax``)
+    minima: int = 0              #: how many of them are the minima along the split (the rest: ``others``)
 
 
 def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
+                 kind: str = 'equation', others: Sequence[tuple[Fit, str]] = (),
                  tick: Callable[[], None] | None = None) -> SplitChoice:
     """Among the equation error's minima along the gain split (:func:`split_candidates`),
     the one whose ``imm`` innovations are the most likely on u, y.
@@ -1098,8 +1101,20 @@ def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
     against the criterion's 2.2×); paper_sim seed 3 switched, by 24 nats, to no effect
     (D1 −100 % either way). ``tick`` is called after each factor and each candidate
     scored.
+
+    ``kind`` is ``fit``'s criterion (the minima along the split are the equation
+    error's); ``others`` are further candidates scored alike, with their criteria: the
+    fit of the criterion that :func:`identify`'s whiteness rule did not choose. On
+    motor1_load3 at the middle noise level the equation error keeps D1 +15 % and the MKF
+    2.7× the true model's, while armax, 23 nats more likely for the ``imm``, has 1.1×.
     """
     cands = split_candidates(fit, u, y, tick=tick)
+    minima = len(cands)
+    kinds = [kind] + ['equation'] * (minima - 1)
+    for other, other_kind in others:
+        if _stable(other.params.a2) and not degenerate(other.params):
+            cands.append(other)
+            kinds.append(other_kind)
     scores: list[tuple[float, float, float]] = []
     noises: list[NoiseEstimate | None] = []
     for i, c in enumerate(cands):
@@ -1123,7 +1138,7 @@ def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
         kept = best
     noise = noises[kept]
     assert noise is not None
-    return SplitChoice(cands[kept], noise, kept, scores)
+    return SplitChoice(cands[kept], noise, kept, scores, tuple(kinds), minima)
 
 
 # --------------------------------------------------------------------------- the record
@@ -1279,6 +1294,10 @@ class Identification:
                 'key-term equation error with a moving-average noise model (A2 y − B2 v̂)/Cn')
         kappa = (f'κ = {self.kappa:.3g}; armax below {WHITE_NOISE_KAPPA}'
                  if math.isfinite(self.kappa) else 'chosen on the command line')
+        kinds = self.extra.get('split_kinds') or ()
+        if kinds and kinds[int(self.extra.get('split_kept', 0))] != kinds[0]:
+            kappa += (f"; {kinds[0]} by that rule, {self.criterion} by the imm's likelihood "
+                      f'(gain split, below)')
         poles1 = ', '.join(_fmt_root(z) for z in np.roots(np.concatenate([[1.0], p.a1])))
         poles2 = ', '.join(_fmt_root(z) for z in np.roots(np.concatenate([[1.0], p.a2])))
         return [
@@ -1307,18 +1326,26 @@ class Identification:
         if not scores:
             return []
         kept = int(self.extra.get('split_kept', 0))
-        gains = ', '.join(f'{g:.3g}' for g, _, _ in sorted(scores))
-        others = [(v, g) for i, (g, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
+        minima = int(self.extra.get('split_minima', len(scores)))
+        kinds = tuple(self.extra.get('split_kinds', ())) or ('equation',) * len(scores)
+
+        def name(i: int) -> str:
+            g = f'{scores[i][0]:.3g}'
+            return g if i < minima else f'the {kinds[i]} fit ({g})'
+
+        gains = ', '.join(f'{g:.3g}' for g, _, _ in sorted(scores[:minima]))
+        also = ''.join(f', and {name(i)}' for i in range(minima, len(scores)))
+        others = [(v, i) for i, (_, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
         lead = ''
         if others:
-            v, g = min(others)
+            v, i = min(others)
             d = v - scores[kept][2]
             lead = (f', by {d:.1f} nats over the next' if d >= 0 else
-                    f' ({g:.3g} is {-d:.1f} nats ahead, within the {SPLIT_MARGIN:g} a switch needs)')
-        lowest = min(range(len(scores)), key=lambda i: scores[i][1])
-        line = (f'gain split: {len(scores)} minim{"a" if len(scores) > 1 else "um"} of the '
-                f"criterion along it (L1's DC gain {gains}); the imm's innovation likelihood "
-                f'keeps {scores[kept][0]:.3g}{lead} (the criterion\'s lowest: '
+                    f' ({name(i)} is {-d:.1f} nats ahead, within the {SPLIT_MARGIN:g} a switch needs)')
+        lowest = min(range(minima), key=lambda i: scores[i][1])
+        line = (f'gain split: {minima} minim{"a" if minima > 1 else "um"} of the '
+                f"criterion along it (L1's DC gain {gains}){also}; the imm's innovation "
+                f'likelihood keeps {name(kept)}{lead} (the criterion\'s lowest: '
                 f'{scores[lowest][0]:.3g})')
         return [line]
 
@@ -1395,12 +1422,15 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
     choice: SplitChoice | None = None
     scale = max(float(np.var(chosen.eps[WARMUP:])), 1e-12 * float(np.var(yt)))
     if not degenerate(p):
-        total += 2 * len(SPLIT_FACTORS) + 1
-        choice = select_split(chosen, ut, yt, scale=scale, tick=tick)
-        for _ in range(len(SPLIT_FACTORS) + 1 - len(choice.scores)):
+        other = ee if kind == 'armax' else armax
+        others = ([(other, 'equation' if kind == 'armax' else 'armax')]
+                  if other is not None and criterion == 'auto' else [])
+        total += 2 * len(SPLIT_FACTORS) + 1 + len(others)
+        choice = select_split(chosen, ut, yt, scale=scale, kind=kind, others=others, tick=tick)
+        for _ in range(len(SPLIT_FACTORS) + 1 + len(others) - len(choice.scores)):
             tick()                           # the minima found again: nothing to score
         if choice.kept:
-            chosen, kind = choice.fit, 'equation'
+            chosen, kind = choice.fit, choice.kinds[choice.kept]
             p = chosen.params
     r = respond(p, ut)
     if np.count_nonzero(r.zone == 1) < 2 or np.count_nonzero(r.zone == 3) < 2:
@@ -1455,7 +1485,8 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         seconds=time.monotonic() - t0,
         extra={'equation_cost': ee.cost, 'armax_cost': armax.cost if armax else math.nan,
                **({'split_profile': profile.gains} if profile is not None else {}),
-               **({'split_scores': choice.scores, 'split_kept': choice.kept}
+               **({'split_scores': choice.scores, 'split_kept': choice.kept,
+                   'split_kinds': choice.kinds, 'split_minima': choice.minima}
                   if choice is not None else {})},
         warnings=tuple(warnings))
 

@@ -7,7 +7,7 @@ records (the shipped bags, and the further models simulated with seed 0 like the
 where they do not, the test is a strict xfail whose reason says how far and why, so it
 fails loudly the day the figure is reached. They are single records: over seeds 0–4 the
 fit held on all 40 records, the backlash within 10 % on 23 of the 30 at the low and
-middle levels, and the MKF ratio, dominated by x22, within 1.2 on 8 of the 40
+middle levels, and the MKF ratio, dominated by x22, within 1.2 on 10 of the 40
 (doc/limits.md has them per row and seed).
 """
 
@@ -277,8 +277,8 @@ FIT_CASES = ALL
 BACKLASH_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine', 'motor1_load3_low',
     pytest.param('motor1_load3_mid', marks=_xfail(
-        f'D1 +15 % (D2 +3 %); {BIASED}the Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), '
-        'and D1 scatters by ±12 % over seeds; the imm likelihood maximised with a '
+        f'D1 +16 % (D2 +7 %); {BIASED}the Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), '
+        'and D1 scatters by ±15 % over seeds; the imm likelihood maximised with a '
         'block-diagonal Q gives D1 +20 %, with the truth\'s Q structure given +4.9 %: the '
         'noise model\'s structure is what is missing (doc/limits.md)')),
     'motor3_load2_low', 'motor3_load2_mid']
@@ -287,7 +287,8 @@ MKF_CASES = [
     pytest.param('xaxis_high_noise', marks=pytest.mark.xfail(strict=False, reason=
         # not strict: which gain of the flat band is kept rests on differences of 0.05 %
         # in the criterion, which another machine's rounding may move
-        '≈ 1.8× (6.7× before the split profile); the criterion, not the record: the '
+        '≈ 1.9× (6.7× before the split profile; 1.8× before armax was a candidate of '
+        "the imm's choice); the criterion, not the record: the "
         'equation error is flat along the split here (95 % band: L1 gains 0.28–1.57, the '
         "truth's 0.81; held at 0.5×, 1× and 2× the truth's, the MKF is 2.7×, 0.95× and "
         '5.0×), while the bound on D is 1.3–8.3 % with the noise structure known and '
@@ -295,9 +296,7 @@ MKF_CASES = [
     pytest.param('paper_sim', marks=_xfail(
         "≈ 2×: D1 is not identifiable from 1400 samples at the paper's noise (bound ≥ 48 %); "
         'models drawn from the bound reach ≤ 1.2× in 33–80 % of draws')),
-    'motor1_load3_low',
-    pytest.param('motor1_load3_mid', marks=_xfail(
-        f'≈ 2.7×: D1 +15 %; {BIASED}at ±1σ of the bound the MKF is 1.04–1.37×')),
+    'motor1_load3_low', 'motor1_load3_mid',
     pytest.param('motor3_load2_low', marks=_xfail(
         f'≈ 1.6×; out of reach from this record: {GAIN_SPLIT}: the MKF stays within 1.2× '
         'only for a split error under 0.18 %, and its bound is 1.97 % (7×–7.7× at ±1σ)')),
@@ -330,17 +329,20 @@ def test_a_weak_gain_split_is_warned_of_with_its_band(identified: Any, name: str
     """xaxis_high_noise's record is too noisy to fix the gain split: the search runs away
     along it (b22 ≈ 6e4, ô ≈ 0), and the profile along L1's DC gain brings the model back
     (a lower equation error), with a warning that gives the band of gains the criterion
-    cannot tell apart (measured 0.277 … 1.57, the truth's 0.808, kept 0.578); every other
-    row fixes the split (|b2j| ≤ 0.7) and gets no warning."""
+    cannot tell apart (measured 0.277 … 1.57, the truth's 0.808, lowest 0.578; the imm's
+    likelihood keeps the armax fit's 0.534); every other row fixes the split (|b2j| ≤ 0.7)
+    and gets no warning."""
     c = identified(name)
     p = SandwichParams.from_model(c.model)
     assert ident_mod.l2_split(p) < 1.0
     if name == 'xaxis_high_noise':
         [w] = c.warnings
         assert w.startswith('weak gain split: ') and 'x22' in w
-        m = re.search(r'lowest near ([-\d.e+]+) \(kept\), .* for gains ([-\d.e+]+) … ([-\d.e+]+):', w)
+        m = re.search(r"lowest near ([-\d.e+]+) \((?:kept|([-\d.e+]+) kept by the imm's "
+                      r"likelihood)\), .* for gains ([-\d.e+]+) … ([-\d.e+]+):", w)
         assert m, w
-        kept, lo, hi = map(float, m.groups())
+        kept = float(m.group(2) or m.group(1))           # the imm's choice, else the lowest
+        lo, hi = float(m.group(3)), float(m.group(4))
         assert kept == pytest.approx(ident_mod.l1_gain(p), rel=1e-3)
         assert lo <= kept <= hi and hi / lo > 2
         truth = SandwichParams.from_model(normalise(c.truth).model)
@@ -394,9 +396,32 @@ def test_the_imm_likelihood_picks_among_the_criterions_minima_along_the_split(
 
     monkeypatch.setattr(ident_mod, 'SPLIT_FACTORS', ())
     alone, comp_alone = run()
-    assert alone.extra['split_kept'] == 0 and len(alone.extra['split_scores']) == 1
+    assert alone.extra['split_kept'] == 0 and alone.extra['split_minima'] == 1
+    assert alone.extra['split_kinds'][1:] == ('armax',)     # the other criterion's fit, not kept
     assert comp_alone.backlash_error['D1'] < -0.3, comp_alone.lines()
     assert comp_alone.mkf_ratio is not None and comp_alone.mkf_ratio > 3.0, comp_alone.lines()
+
+
+def test_the_imm_likelihood_also_chooses_between_the_criteria(identified: Any) -> None:
+    """motor1_load3 at the middle noise level: the whiteness rule keeps the equation error
+    (D1 +15 %, MKF 2.7× the true model's); the armax fit, also a candidate of the imm's
+    choice, is more likely by about 23 nats and has 1.14×. With the criterion given on the
+    command line (``equation``), the other is not a candidate."""
+    c = identified('motor1_load3_mid')
+    res = identify(c.u, c.y, c.truth.n1, c.truth.n2, sample_time=c.truth.sample_time)
+    scores, kept, kinds = (res.extra[k] for k in ('split_scores', 'split_kept', 'split_kinds'))
+    assert kinds[0] == 'equation' and kinds[kept] == 'armax' and res.criterion == 'armax'
+    assert kept >= res.extra['split_minima']                   # not a minimum along the split
+    assert scores[kept][2] < scores[0][2] - ident_mod.SPLIT_MARGIN
+    comp = compare_with_truth(res.model, c.truth, c.u, c.y, n_train=res.n_train, x_true=c.x)
+    assert comp.mkf_ratio is not None and comp.mkf_ratio <= 1.2, comp.lines()
+    assert any('the armax fit' in line for line in res.summary() if line.startswith('gain split: '))
+
+    given = identify(c.u, c.y, c.truth.n1, c.truth.n2, sample_time=c.truth.sample_time,
+                     criterion='equation')
+    assert given.criterion == 'equation' and 'armax' not in given.extra['split_kinds']
+    comp = compare_with_truth(given.model, c.truth, c.u, c.y, n_train=given.n_train, x_true=c.x)
+    assert comp.mkf_ratio is not None and comp.mkf_ratio > 2.0, comp.lines()
 
 
 def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:
