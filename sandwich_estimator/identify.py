@@ -32,14 +32,17 @@ values and keeps the lowest criterion, with a warning giving the band of gains i
 tell apart. The criterion can have several minima along the split, equally low within the
 noise; :func:`select_split` refines from the model rescaled along it and keeps the minimum
 whose ``imm`` innovations are the most likely (the ``imm`` filters the zone consistently,
-so its likelihood counts L1's process noise, which the equation error leaves out).
+so its likelihood counts L1's process noise, which the equation error leaves out). The
+fit of the other criterion (below) is a candidate of that choice as well.
 
 **Noise.** The equation error is the maximum-likelihood criterion when the noise enters
 L2 (process noise, the output noise coloured by L2's poles). When the output noise is
 nearly white (measurement noise dominating) it is biased; then the moving-average noise
 model A2 y = B2 v + Cn(q) e is added (``armax``). ``criterion='auto'`` fits both and keeps
 ``armax`` when its noise model says the output noise is nearly white: κ = Σ_(k≥1) h_k² <
-:data:`WHITE_NOISE_KAPPA`, h the impulse response of Cn/A2 (h0 = 1). The model file's Q
+:data:`WHITE_NOISE_KAPPA`, h the impulse response of Cn/A2 (h0 = 1), unless the ``imm``'s
+likelihood prefers the other by more than :data:`SPLIT_MARGIN` (:func:`select_split`;
+with ``criterion`` given, the other is not a candidate). The model file's Q
 (blockdiag(q1 I_n1, q2 I_n2)) and R maximise the likelihood of the MKF's innovations on the
 training data (:func:`estimate_noise`); x̂0 = 0, P0 = 10⁶ I.
 
@@ -1105,8 +1108,11 @@ def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
     ``kind`` is ``fit``'s criterion (the minima along the split are the equation
     error's); ``others`` are further candidates scored alike, with their criteria: the
     fit of the criterion that :func:`identify`'s whiteness rule did not choose. On
-    motor1_load3 at the middle noise level the equation error keeps D1 +15 % and the MKF
-    2.7× the true model's, while armax, 23 nats more likely for the ``imm``, has 1.1×.
+    motor1_load3 at the middle noise level (seed 0) the equation error has D1 +15 % and
+    the MKF 2.69× the true model's, while armax, 22.6 nats more likely for the ``imm``,
+    has 1.14×. Over the 40 records that candidate was kept on seven: the MKF better on
+    five, worse on xaxis_high_noise seeds 0 and 1 (1.78 → 1.94×, 1.89 → 3.27×), where
+    the ``imm``'s likelihood is known not to point at the truth along the split.
     """
     cands = split_candidates(fit, u, y, tick=tick)
     minima = len(cands)

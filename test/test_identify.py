@@ -278,9 +278,10 @@ BACKLASH_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine', 'motor1_load3_low',
     pytest.param('motor1_load3_mid', marks=_xfail(
         f'D1 +16 % (D2 +7 %); {BIASED}the Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), '
-        'and D1 scatters by ±15 % over seeds; the imm likelihood maximised with a '
-        'block-diagonal Q gives D1 +20 %, with the truth\'s Q structure given +4.9 %: the '
-        'noise model\'s structure is what is missing (doc/limits.md)')),
+        'and D1 lies between −24 % and +16 % over seeds 0–4; the imm likelihood maximised '
+        "over every parameter gives D1 +20 % with Q free in identify's family (which holds "
+        "the truth's here), +4.9 % with the truth's Q up to a scale: the fitted noise "
+        'levels bias it too (doc/limits.md)')),
     'motor3_load2_low', 'motor3_load2_mid']
 MKF_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine',
@@ -291,7 +292,7 @@ MKF_CASES = [
         "the imm's choice); the criterion, not the record: the "
         'equation error is flat along the split here (95 % band: L1 gains 0.28–1.57, the '
         "truth's 0.81; held at 0.5×, 1× and 2× the truth's, the MKF is 2.7×, 0.95× and "
-        '5.0×), while the bound on D is 1.3–8.3 % with the noise structure known and '
+        "5.0×), while the bound on D is 1.3–8.3 % with L1's process noise known and "
         'models drawn from it reach ≤ 1.2× in 79–100 % of draws')),
     pytest.param('paper_sim', marks=_xfail(
         "≈ 2×: D1 is not identifiable from 1400 samples at the paper's noise (bound ≥ 48 %); "
