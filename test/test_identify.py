@@ -1,9 +1,9 @@
 """`sandwich identify` (issue 8): normalisation, the key-term machinery, the issue's figures
-on the shipped bags and on two further models, and bad records (one ERROR line).
+on the shipped bags and on bags of two further models, and bad records (one ERROR line).
 
 The figures (fit within 1.2× of the true model, backlash within 10 % at the low and middle
 noise levels, MKF within 1.2× on the L2 states) are asserted where they hold on these
-records (the shipped bags, and the further models simulated with seed 0 like the bags);
+records (the shipped bags, and bags of the further models written the same way, seed 0);
 where they do not, the test is a strict xfail whose reason says how far and why, so it
 fails loudly the day the figure is reached. They are single records: over seeds 0–4 the
 fit held on all 40 records, the backlash within 10 % on 23 of the 30 at the low and
@@ -240,15 +240,24 @@ def _shipped(name: str, tmp: Path) -> Case:
     return Case(name, SHIPPED_CASES[name], model, truth, u, y, x, n_train, warnings)
 
 
-def _further(name: str) -> Case:
+def _further(name: str, tmp: Path) -> Case:
+    """A further model at a noise level, written as an experiment bag like the shipped ones
+    (:func:`bags.write_experiment`, seed 0) and identified from that bag."""
     base, level = name.rsplit('_', 1)
     qf, rf = LEVELS[level]
     m = load_model(MODELS / f'{base}.yaml')
-    truth = m.with_noise(Q=m.Q * qf, R=m.R * rf)
-    sim = simulate(truth, excitation_input(truth.excitation, 6000), seed=0)
-    result = identify(sim.u, sim.y, truth.n1, truth.n2, sample_time=truth.sample_time, name=name)
-    return Case(name, level, result.model, truth, sim.u, sim.y, sim.x, result.n_train,
-                result.warnings)
+    q = float(m.Q[0, 0])
+    assert np.array_equal(m.Q, q * np.eye(m.n))                  # the file's Q is q·I
+    path = tmp / name
+    bags.write_experiment(path, bags.Scenario(name, base, q * qf, m.R * rf, 6000, 0,
+                                              f'{base} at the {level} noise level'))
+    record = ident_mod.read_record(path)
+    truth = record.truth
+    assert truth is not None and np.array_equal(truth.Q, m.Q * qf) and truth.R == m.R * rf
+    result = identify(record.u, record.y, truth.n1, truth.n2, sample_time=record.sample_time,
+                      velocity_scale=record.velocity_scale, name=name)
+    return Case(name, level, result.model, truth, record.u, record.y, bags.read_truth(path).x,
+                result.n_train, result.warnings)
 
 
 @pytest.fixture(scope='module')
@@ -257,7 +266,7 @@ def identified(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
     def get(name: str) -> Case:
         if name not in _CACHE:
-            _CACHE[name] = _shipped(name, tmp) if name in SHIPPED_CASES else _further(name)
+            _CACHE[name] = _shipped(name, tmp) if name in SHIPPED_CASES else _further(name, tmp)
         return _CACHE[name]
     return get
 
