@@ -1302,7 +1302,8 @@ class Identification:
                  if math.isfinite(self.kappa) else 'chosen on the command line')
         kinds = self.extra.get('split_kinds') or ()
         if kinds and kinds[int(self.extra.get('split_kept', 0))] != kinds[0]:
-            kappa += (f"; {kinds[0]} by that rule, {self.criterion} by the imm's likelihood "
+            how = 'by that rule' if math.isfinite(self.kappa) else 'as given'
+            kappa += (f"; {kinds[0]} {how}, {self.criterion} by the imm's likelihood "
                       f'(gain split, below)')
         poles1 = ', '.join(_fmt_root(z) for z in np.roots(np.concatenate([[1.0], p.a1])))
         poles2 = ', '.join(_fmt_root(z) for z in np.roots(np.concatenate([[1.0], p.a2])))
