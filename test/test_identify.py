@@ -5,9 +5,9 @@ The figures (fit within 1.2× of the true model, backlash within 10 % at the low
 noise levels, MKF within 1.2× on the L2 states) are asserted where they hold on these
 records (the shipped bags, and bags of the further models written the same way, seed 0);
 where they do not, the test is a strict xfail whose reason says how far and why, so it
-fails loudly the day the figure is reached. They are single records: over seeds 0–4 the
-fit held on all 40 records, the backlash within 10 % on 23 of the 30 at the low and
-middle levels, and the MKF ratio, dominated by x22, within 1.2 on 10 of the 40
+fails loudly the day the figure is reached. They are single records: over seeds 0–9 the
+fit held on all 80 records, the backlash within 10 % on 45 of the 60 at the low and
+middle levels, and the MKF ratio, dominated by x22, within 1.2 on 16 of the 80
 (doc/limits.md has them per row and seed).
 """
 
