@@ -1,6 +1,6 @@
 """The two modes of the imm's likelihood along the gain split (doc/limits.md).
 
-Run:  .venv/bin/python scripts/identify_bounds/modes.py [--row ROW] [--start F ...] [SEED ...]
+Run:  .venv/bin/python scripts/identify_bounds/modes.py [--row ROW] [--start F]... [SEED ...]
 
 For each seed (default 0 1 5 6 8) of the row (default xaxis_square_sine, the X axis at the
 middle noise level; records as rows.py builds them), from each start F (default 1.0 and
@@ -118,8 +118,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('seeds', nargs='*', type=int, default=[0, 1, 5, 6, 8])
     ap.add_argument('--row', default='xaxis_square_sine')
-    ap.add_argument('--start', type=float, nargs='+', default=[1.0, 0.42])
+    ap.add_argument('--start', type=float, action='append',
+                    help='a start, as a multiple of the truth\'s gain (repeat; default 1 and 0.42)')
     args = ap.parse_args()
+    args.start = args.start or [1.0, 0.42]
     for seed in args.seeds:
         r = build_row(args.row, seed)
         n = r.n_train
