@@ -33,7 +33,9 @@ tell apart. The criterion can have several minima along the split, equally low w
 noise; :func:`select_split` refines from the model rescaled along it and keeps the minimum
 whose ``imm`` innovations are the most likely (the ``imm`` filters the zone consistently,
 so its likelihood counts L1's process noise, which the equation error leaves out). The
-fit of the other criterion (below) is a candidate of that choice as well.
+fit of the other criterion (below) is a candidate of that choice as well. Where the
+profile was needed, the kept model is then refined by the ``imm``'s likelihood itself
+(:func:`refine_likelihood`).
 
 **Noise.** The equation error is the maximum-likelihood criterion when the noise enters
 L2 (process noise, the output noise coloured by L2's poles). When the output noise is
@@ -1082,6 +1084,7 @@ class SplitChoice(NamedTuple):
     scores: list[tuple[float, float, float]]   #: (L1 gain, its criterion's cost, imm −ln L)
     kinds: tuple[str, ...] = ()  #: each candidate's criterion (``equation`` or ``armax``)
     minima: int = 0              #: how many of them are the minima along the split (the rest: ``others``)
+    imm_noise: NoiseEstimate | None = None   #: the kept candidate's noise fit for the ``imm``
 
 
 def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
@@ -1123,6 +1126,7 @@ def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
             kinds.append(other_kind)
     scores: list[tuple[float, float, float]] = []
     noises: list[NoiseEstimate | None] = []
+    imm_noises: list[NoiseEstimate | None] = []
     for i, c in enumerate(cands):
         try:
             mk: NoiseEstimate | None = estimate_noise(c.params, u, y, scale=scale)
@@ -1131,11 +1135,14 @@ def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
                 raise
             mk = None
         value = math.inf
+        im: NoiseEstimate | None = None
         if mk is not None:
             with contextlib.suppress(IdentifyError):
-                value = estimate_noise(c.params, u, y, scale=scale, kind='imm', start=mk).nll
+                im = estimate_noise(c.params, u, y, scale=scale, kind='imm', start=mk)
+                value = im.nll
         scores.append((l1_gain(c.params), c.cost, value))
         noises.append(mk)
+        imm_noises.append(im)
         if tick is not None:
             tick()
     kept = 0
@@ -1144,7 +1151,94 @@ def select_split(fit: Fit, u: np.ndarray, y: np.ndarray, *, scale: float,
         kept = best
     noise = noises[kept]
     assert noise is not None
-    return SplitChoice(cands[kept], noise, kept, scores, tuple(kinds), minima)
+    return SplitChoice(cands[kept], noise, kept, scores, tuple(kinds), minima, imm_noises[kept])
+
+
+def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y: np.ndarray,
+                      *, max_iter: int = 40) -> tuple[SandwichParams, NoiseEstimate]:
+    """(p, noise) moved to a maximum of the ``imm``'s innovation likelihood on u, y.
+
+    Over every parameter θ = (a1, b1, ln m2, ln D1, ln D2, a2, b22 …) and ln (q1, q2, r)
+    together, by Fisher scoring with Levenberg–Marquardt damping as in
+    :func:`estimate_noise`: ∂ν, ∂S by forward differences (h = 10⁻⁴ |θi|, at least
+    10⁻⁷; 10⁻³ on the noise logs), a step kept only if −ln L falls, until it falls by less
+    than 0.01 nats. Unstable L1 or L2 and a diverging filter count as −ln L = ∞.
+    :func:`identify` uses it where the equation error cannot fix the gain split (its
+    profile was needed): on xaxis_high_noise it moves the MKF from 1.94× to 1.23× the
+    true model's and D1 from −41 % to −7 %. Elsewhere it is not used: over the 40 test
+    records it met the MKF goal on 6 against ``identify``'s 10 (doc/limits.md).
+    """
+    n1, n2 = p.n1, p.n2
+    theta = _pack(p)
+    nt = theta.shape[0]
+    x = np.concatenate([theta, np.log(np.maximum([noise.q1, noise.q2, noise.r], 1e-300))])
+    x[nt:] = np.maximum(x[nt:], math.log(max(noise.r, 1e-300)) - 20.0)
+    evals = 0
+
+    def run(x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        nonlocal evals
+        evals += 1
+        q = _unpack(x[:nt], n1, n2)
+        if not (np.all(np.isfinite(x)) and _stable(q.a1) and _stable(q.a2)):
+            return None
+        q1, q2, r = np.exp(x[nt:])
+        try:
+            model = q.to_model(Q=np.diag([q1] * n1 + [q2] * n2), R=float(r))
+        except ModelError:
+            return None
+        nu, S = _innovations(model, u, y, 'imm')
+        nu, S = nu[WARMUP:], S[WARMUP:]
+        return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
+
+    cur = run(x)
+    if cur is None:
+        msg = 'the IMM with the identified model diverges on the training data'
+        raise IdentifyError(msg)
+    best = _nll(*cur)
+    lam = 1e-2
+    k = x.shape[0]
+    for _ in range(max_iter):
+        nu, S = cur
+        h = 1e-4 * np.maximum(np.abs(x), 1e-3)
+        h[nt:] = 1e-3
+        dnu = np.zeros((nu.shape[0], k))
+        dS = np.zeros((nu.shape[0], k))
+        for i in range(k):
+            d = np.zeros(k)
+            d[i] = h[i]
+            out = run(x + d)
+            if out is not None:
+                dnu[:, i] = (out[0] - nu) / h[i]
+                dS[:, i] = (out[1] - S) / h[i]
+        g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)     # ∂(−ln L)/∂x
+        a = dnu / np.sqrt(S)[:, None]
+        b = dS / S[:, None]
+        F = a.T @ a + 0.5 * b.T @ b                                          # Fisher information
+        gain = 0.0
+        for _ in range(10):
+            try:
+                step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                lam *= 6.0
+                continue
+            out = run(x + step)
+            value = _nll(*out) if out is not None else math.inf
+            if out is not None and value < best:
+                gain = best - value
+                x, cur, best = x + step, out, value
+                lam = max(lam / 4.0, 1e-7)
+                break
+            lam *= 6.0
+        if gain < 1e-2:
+            break
+    q1, q2, r = (float(v) for v in np.exp(x[nt:]))
+    return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
+
+
+def equation_error(p: SandwichParams, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """ε = A2(q) y − B2(q) v̂ of ``p`` (v̂ simulated from u), the key-term equation error."""
+    v = _respond_v(p, u).v
+    return y + _fir(p.a2, y) - _fir(p.b2, v)
 
 
 # --------------------------------------------------------------------------- the record
@@ -1325,8 +1419,18 @@ class Identification:
             (f'noise (MKF innovation likelihood, training): Q = blockdiag({nz.q1:.4g}·I{n1}, '
              f'{nz.q2:.4g}·I{n2}), R = {nz.r:.4g}; MKF mean NIS on validation {self.val_nis:.3f}'),
             *self._split_lines(),
+            *self._refined_lines(),
             *(f'WARNING: {w}' for w in self.warnings),
         ]
+
+    def _refined_lines(self) -> list[str]:
+        ref = self.extra.get('likelihood_refined')
+        if not ref:
+            return []
+        g0, g1, v0, v1 = ref
+        return [(f"refined by the imm's innovation likelihood, every parameter and the noise "
+                 f"together (the criterion cannot fix the split here): L1's DC gain {g0:.3g} "
+                 f'→ {g1:.3g}, −ln L {v0:.1f} → {v1:.1f}')]
 
     def _split_lines(self) -> list[str]:
         scores = self.extra.get('split_scores')
@@ -1439,13 +1543,26 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         if choice.kept:
             chosen, kind = choice.fit, choice.kinds[choice.kept]
             p = chosen.params
+    refined: tuple[float, float, float, float] | None = None
+    if profile is not None and choice is not None and choice.imm_noise is not None:
+        # the equation error cannot fix the split here: the imm's likelihood refines it
+        total += 1
+        try:
+            q, im = refine_likelihood(p, choice.imm_noise, ut, yt)
+        except IdentifyError:
+            q = None
+        if q is not None and not degenerate(q) and im.nll < choice.imm_noise.nll:
+            refined = (l1_gain(p), l1_gain(q), choice.imm_noise.nll, im.nll)
+            p = q
+        tick()
     r = respond(p, ut)
     if np.count_nonzero(r.zone == 1) < 2 or np.count_nonzero(r.zone == 3) < 2:
         msg = ('the identified backlash input ô never moves through the backlash in both '
                'directions: the backlash is unidentifiable from this record')
         raise IdentifyError(msg)
-    eps = chosen.eps[WARMUP:]
-    noise = choice.noise if choice is not None else estimate_noise(p, ut, yt, scale=scale)
+    eps = chosen.eps[WARMUP:] if refined is None else equation_error(p, ut, yt)[WARMUP:]
+    noise = (choice.noise if choice is not None and refined is None else
+             estimate_noise(p, ut, yt, scale=scale))
     tick()
     model = p.to_model(name=name, sample_time=sample_time, velocity_scale=velocity_scale,
                        Q=noise.Q(n1, n2), R=noise.r)
@@ -1464,8 +1581,9 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         m = n_train - WARMUP
         near = [g for g, c in profile.gains if 0.5 * m * math.log(c / c_min) <= 1.92]
         lowest = l1_gain(profile.fit.params)
-        kept = ('(kept)' if choice is None or not choice.kept else
-                f"({l1_gain(p):.3g} kept by the imm's likelihood)")
+        kept = ('(kept)' if (choice is None or not choice.kept) and refined is None else
+                f"({l1_gain(p):.3g} kept by the imm's likelihood)" if refined is None else
+                f"({l1_gain(p):.3g} after the imm's likelihood chose and refined it)")
         warnings.append(
             f"weak gain split: the search first ran away along it (L2's numerator to "
             f'{split0:.3g}, ô ≈ 0); held at {len(profile.gains)} values of L1\'s DC gain, the '
@@ -1494,7 +1612,8 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
                **({'split_profile': profile.gains} if profile is not None else {}),
                **({'split_scores': choice.scores, 'split_kept': choice.kept,
                    'split_kinds': choice.kinds, 'split_minima': choice.minima}
-                  if choice is not None else {})},
+                  if choice is not None else {}),
+               **({'likelihood_refined': refined} if refined is not None else {})},
         warnings=tuple(warnings))
 
 

@@ -202,6 +202,8 @@ class Case(NamedTuple):
     x: np.ndarray
     n_train: int
     warnings: tuple[str, ...] = ()
+    summary: tuple[str, ...] = ()       #: identify's summary lines (not on the command-line path)
+    extra: Any = None                   #: identify's ``extra`` (not on the command-line path)
 
 
 _CACHE: dict[str, Case] = {}
@@ -236,7 +238,8 @@ def _shipped(name: str, tmp: Path) -> Case:
     else:
         result = identify(u, y, truth.n1, truth.n2, sample_time=truth.sample_time,
                           velocity_scale=truth.velocity_scale, name=name)
-        model, n_train, warnings = result.model, result.n_train, result.warnings
+        return Case(name, SHIPPED_CASES[name], result.model, truth, u, y, x, result.n_train,
+                    result.warnings, tuple(result.summary()), result.extra)
     return Case(name, SHIPPED_CASES[name], model, truth, u, y, x, n_train, warnings)
 
 
@@ -257,7 +260,7 @@ def _further(name: str, tmp: Path) -> Case:
     result = identify(record.u, record.y, truth.n1, truth.n2, sample_time=record.sample_time,
                       velocity_scale=record.velocity_scale, name=name)
     return Case(name, level, result.model, truth, record.u, record.y, bags.read_truth(path).x,
-                result.n_train, result.warnings)
+                result.n_train, result.warnings, tuple(result.summary()), result.extra)
 
 
 @pytest.fixture(scope='module')
@@ -297,8 +300,8 @@ MKF_CASES = [
     pytest.param('xaxis_high_noise', marks=pytest.mark.xfail(strict=False, reason=
         # not strict: which gain of the flat band is kept rests on differences of 0.05 %
         # in the criterion, which another machine's rounding may move
-        '≈ 1.9× (6.7× before the split profile; 1.8× before armax was a candidate of '
-        "the imm's choice); the criterion, not the record: the "
+        "≈ 1.23× (6.7× before the split profile, 1.8–1.9× before the imm's likelihood "
+        'refined the model there); the criterion, not the record: the '
         'equation error is flat along the split here (95 % band: L1 gains 0.28–1.57, the '
         "truth's 0.81; held at 0.5×, 1× and 2× the truth's, the MKF is 2.7×, 0.95× and "
         "5.0×), while the bound on D is 1.3–8.3 % with L1's process noise known and "
@@ -340,16 +343,17 @@ def test_a_weak_gain_split_is_warned_of_with_its_band(identified: Any, name: str
     along it (b22 ≈ 6e4, ô ≈ 0), and the profile along L1's DC gain brings the model back
     (a lower equation error), with a warning that gives the band of gains the criterion
     cannot tell apart (measured 0.277 … 1.57, the truth's 0.808, lowest 0.578; the imm's
-    likelihood keeps the armax fit's 0.534); every other row fixes the split (|b2j| ≤ 0.7)
-    and gets no warning."""
+    likelihood keeps the armax fit's 0.534 and refines it to 0.675); every other row fixes
+    the split (|b2j| ≤ 0.7) and gets no warning."""
     c = identified(name)
     p = SandwichParams.from_model(c.model)
     assert ident_mod.l2_split(p) < 1.0
     if name == 'xaxis_high_noise':
         [w] = c.warnings
         assert w.startswith('weak gain split: ') and 'x22' in w
-        m = re.search(r"lowest near ([-\d.e+]+) \((?:kept|([-\d.e+]+) kept by the imm's "
-                      r"likelihood)\), .* for gains ([-\d.e+]+) … ([-\d.e+]+):", w)
+        m = re.search(r"lowest near ([-\d.e+]+) \((?:kept|([-\d.e+]+) (?:kept by the imm's "
+                      r"likelihood|after the imm's likelihood chose and refined it))\), .* "
+                      r"for gains ([-\d.e+]+) … ([-\d.e+]+):", w)
         assert m, w
         kept = float(m.group(2) or m.group(1))           # the imm's choice, else the lowest
         lo, hi = float(m.group(3)), float(m.group(4))
@@ -418,20 +422,39 @@ def test_the_imm_likelihood_also_chooses_between_the_criteria(identified: Any) -
     choice, is more likely by about 23 nats and has 1.14×. With the criterion given on the
     command line (``equation``), the other is not a candidate."""
     c = identified('motor1_load3_mid')
-    res = identify(c.u, c.y, c.truth.n1, c.truth.n2, sample_time=c.truth.sample_time)
-    scores, kept, kinds = (res.extra[k] for k in ('split_scores', 'split_kept', 'split_kinds'))
-    assert kinds[0] == 'equation' and kinds[kept] == 'armax' and res.criterion == 'armax'
-    assert kept >= res.extra['split_minima']                   # not a minimum along the split
+    scores, kept, kinds = (c.extra[k] for k in ('split_scores', 'split_kept', 'split_kinds'))
+    assert kinds[0] == 'equation' and kinds[kept] == 'armax'
+    assert kept >= c.extra['split_minima']                     # not a minimum along the split
     assert scores[kept][2] < scores[0][2] - ident_mod.SPLIT_MARGIN
-    comp = compare_with_truth(res.model, c.truth, c.u, c.y, n_train=res.n_train, x_true=c.x)
+    comp = compare_with_truth(c.model, c.truth, c.u, c.y, n_train=c.n_train, x_true=c.x)
     assert comp.mkf_ratio is not None and comp.mkf_ratio <= 1.2, comp.lines()
-    assert any('the armax fit' in line for line in res.summary() if line.startswith('gain split: '))
+    assert any('the armax fit' in line for line in c.summary if line.startswith('gain split: '))
+    assert any('armax by the imm' in line for line in c.summary if line.startswith('criterion: '))
 
     given = identify(c.u, c.y, c.truth.n1, c.truth.n2, sample_time=c.truth.sample_time,
                      criterion='equation')
     assert given.criterion == 'equation' and 'armax' not in given.extra['split_kinds']
     comp = compare_with_truth(given.model, c.truth, c.u, c.y, n_train=given.n_train, x_true=c.x)
     assert comp.mkf_ratio is not None and comp.mkf_ratio > 2.0, comp.lines()
+
+
+def test_where_the_criterion_cannot_fix_the_split_the_imm_likelihood_refines_the_model(
+        identified: Any) -> None:
+    """xaxis_high_noise: after the split profile and the imm's choice (the armax fit, L1's
+    gain 0.534, D1 −41 %, MKF 1.94× the true model's), every parameter and the noise are
+    refined by the imm's likelihood: −ln L falls by 36 nats, L1's gain goes to 0.675 (the
+    truth's 0.808), D1 to −7 % and the MKF to 1.23×. On a row that fixes the split there
+    is no refinement."""
+    c = identified('xaxis_high_noise')
+    g0, g1, before, after = c.extra['likelihood_refined']
+    assert after < before - 20.0 and g1 > g0
+    assert any(line.startswith("refined by the imm's innovation likelihood") for line in c.summary)
+    comp = compare_with_truth(c.model, c.truth, c.u, c.y, n_train=c.n_train, x_true=c.x)
+    assert abs(comp.backlash_error['D1']) < 0.15, comp.lines()
+    assert comp.mkf_ratio is not None and comp.mkf_ratio < 1.5, comp.lines()
+    for name in ('xaxis_square_sine', 'motor1_load3_mid', 'paper_sim'):
+        extra = identified(name).extra
+        assert 'likelihood_refined' not in extra and 'split_profile' not in extra
 
 
 def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:

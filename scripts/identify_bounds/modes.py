@@ -6,10 +6,8 @@ For each seed (default 0 1 5 6 8) of the row (default xaxis_square_sine, the X a
 middle noise level; records as rows.py builds them), from each start F (default 1.0 and
 0.42: the normalised truth rescaled along the split to F times L1's DC gain and refined by
 the equation error with that gain held, identify.refine_projected), the imm's innovation
-likelihood on the training part is maximised over every parameter θ = identify._pack(p)
-and the noise x = ln(q1, q2, r) (Q = blockdiag(q1 I, q2 I)), by Levenberg–Marquardt on
-Fisher scoring with finite-difference derivatives of ν and S (as identify.estimate_noise
-does for the noise alone). Printed per start: where it ends (L1's gain over the truth's,
+likelihood on the training part is maximised over every parameter and the noise
+(identify.refine_likelihood). Printed per start: where it ends (L1's gain over the truth's,
 D1 error, the MKF ratio of identify.compare_with_truth with the noise refitted for the MKF
 as identify does) and −ln L.
 """
@@ -17,7 +15,6 @@ as identify does) and −ln L.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -28,90 +25,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from rows import build_row
 
-from sandwich_estimator.errors import ModelError
 from sandwich_estimator.identify import (
-    WARMUP,
-    NoiseEstimate,
     SandwichParams,
-    _innovations,
-    _nll,
-    _pack,
     _scaled,
-    _stable,
-    _unpack,
     compare_with_truth,
     estimate_noise,
     l1_gain,
     normalise,
+    refine_likelihood,
     refine_projected,
 )
-
-
-def maximise(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y: np.ndarray, *,
-             velocity_scale: float, max_iter: int = 30) -> tuple[SandwichParams, NoiseEstimate]:
-    """The imm's −ln L minimised over (θ, ln q1, ln q2, ln r) from (p, noise)."""
-    n1, n2 = p.n1, p.n2
-    theta = _pack(p)
-    nt = theta.shape[0]
-    x = np.concatenate([theta, np.log(np.maximum([noise.q1, noise.q2, noise.r], 1e-300))])
-    x[nt:] = np.maximum(x[nt:], math.log(noise.r) - 20.0)
-    evals = 0
-
-    def run(x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        nonlocal evals
-        evals += 1
-        q = _unpack(x[:nt], n1, n2)
-        if not (_stable(q.a1) and _stable(q.a2)):
-            return None
-        q1, q2, r = np.exp(x[nt:])
-        try:
-            model = q.to_model(Q=np.diag([q1] * n1 + [q2] * n2), R=float(r),
-                               velocity_scale=velocity_scale)
-        except ModelError:
-            return None
-        nu, S = _innovations(model, u, y, 'imm')
-        nu, S = nu[WARMUP:], S[WARMUP:]
-        return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
-
-    cur = run(x)
-    if cur is None:
-        msg = 'the imm diverges from this start'
-        raise RuntimeError(msg)
-    best = _nll(*cur)
-    lam = 1e-2
-    k = x.shape[0]
-    for _ in range(max_iter):
-        nu, S = cur
-        h = 1e-4 * np.maximum(np.abs(x), 1e-3)
-        h[nt:] = 1e-3
-        dnu = np.zeros((nu.shape[0], k))
-        dS = np.zeros((nu.shape[0], k))
-        for i in range(k):
-            d = np.zeros(k)
-            d[i] = h[i]
-            out = run(x + d)
-            if out is not None:
-                dnu[:, i] = (out[0] - nu) / h[i]
-                dS[:, i] = (out[1] - S) / h[i]
-        g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)
-        a = dnu / np.sqrt(S)[:, None]
-        b = dS / S[:, None]
-        F = a.T @ a + 0.5 * b.T @ b
-        gain = 0.0
-        for _ in range(10):
-            step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
-            out = run(x + step)
-            value = _nll(*out) if out is not None else math.inf
-            if out is not None and value < best:
-                gain = best - value
-                x, cur, best = x + step, out, value
-                lam = max(lam / 4.0, 1e-7)
-                break
-            lam *= 6.0
-        if gain < 1e-2:
-            break
-    q1, q2, r = (float(v) for v in np.exp(x[nt:]))
-    return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
 
 
 def main() -> int:
@@ -135,7 +58,7 @@ def main() -> int:
             scale = float(np.var(yt)) * 1e-3
             mk = estimate_noise(start, ut, yt, scale=scale)
             im = estimate_noise(start, ut, yt, scale=scale, kind='imm', start=mk)
-            p, noise = maximise(start, im, ut, yt, velocity_scale=r.truth.velocity_scale)
+            p, noise = refine_likelihood(start, im, ut, yt)
             mkf = estimate_noise(p, ut, yt, scale=max(noise.q2, noise.r))
             model = p.to_model(name='mode', sample_time=r.truth.sample_time,
                                velocity_scale=r.truth.velocity_scale, Q=mkf.Q(p.n1, p.n2), R=mkf.r)
