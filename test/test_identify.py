@@ -280,20 +280,17 @@ def _xfail(reason: str) -> Any:
 
 GAIN_SPLIT = ('x22 = ŷ[k+1] − v[k] in the eq. (22)–(24) basis moves with the gain split '
               '(v scaled against B22[0] = 1), which the record fixes to a few per cent only')
-#: what the Cramér–Rao analysis (scripts/identify_bounds/crb.py) says of each miss: either
-#: the record cannot pin the model well enough for any unbiased estimator, or it can and
-#: ``identify``'s equation-error criterion is biased there
-BIASED = 'bias of the criterion, not the record: '
 ALL = [*SHIPPED_CASES, *FURTHER_CASES]
 FIT_CASES = ALL
 BACKLASH_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine', 'motor1_load3_low',
     pytest.param('motor1_load3_mid', marks=_xfail(
-        f'D1 +16 % (D2 +7 %); {BIASED}the Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), '
-        'and D1 lies between −24 % and +16 % over seeds 0–4; the imm likelihood maximised '
-        "over every parameter gives D1 +20 % with Q free in identify's family (which holds "
-        "the truth's here), +4.9 % with the truth's Q up to a scale: the fitted noise "
-        'levels bias it too (doc/limits.md)')),
+        'D1 +16 % (D2 +7 %). The Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), but D1 lies '
+        "between −24 % and +16 % over seeds 0–4, records simulated from identify's model "
+        "spread it by 15 % (1σ), and the imm likelihood's maximum on this record, Q free in "
+        "identify's family (which holds the truth's here), has D1 +20 … +29 % (+4.9 % with "
+        "the truth's Q given up to a scale): with the noise levels to be fitted, the record "
+        'does not pin D1 to 10 % (doc/limits.md)')),
     'motor3_load2_low', 'motor3_load2_mid']
 MKF_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine',
