@@ -298,7 +298,8 @@ MKF_CASES = [
         # not strict: which gain of the flat band is kept rests on differences of 0.05 %
         # in the criterion, which another machine's rounding may move
         "≈ 1.23× (6.7× before the split profile, 1.8–1.9× before the imm's likelihood "
-        'refined the model there); the criterion, not the record: the '
+        "refined the model there; that likelihood's maximum near the truth, 8 nats higher, "
+        'has 1.11×); the method, not the record: the '
         'equation error is flat along the split here (95 % band: L1 gains 0.28–1.57, the '
         "truth's 0.81; held at 0.5×, 1× and 2× the truth's, the MKF is 2.7×, 0.95× and "
         "5.0×), while the bound on D is 1.3–8.3 % with L1's process noise known and "
