@@ -64,7 +64,7 @@ criterion is flat along that direction (its lowest minimum had D −33 … −37
 seeds of five, another within 0.5 % D −8 … −12 %: :func:`select_split` tells them apart
 by the ``imm``'s likelihood, though not on every seed: that likelihood itself has a
 second mode there at about 0.45× the gain, within a few nats; at high noise D is
-−7 … −88 % over ten seeds; doc/limits.md has the figures per row and seed). The MKF's
+−7 … −83 % over ten seeds; doc/limits.md has the figures per row and seed). The MKF's
 second L2 state x22 = ŷ[k+1] − v[k] moves with
 the same direction, so the MKF with an identified model usually trails the true model's
 on x22 (x21, the velocity, fares better: 0.94 … 1.3× on the shipped bags).
