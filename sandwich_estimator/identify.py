@@ -938,6 +938,64 @@ def _nll(nu: np.ndarray, S: np.ndarray) -> float:
     return value if math.isfinite(value) else math.inf
 
 
+Innovations = tuple[np.ndarray, np.ndarray]
+
+
+def _fisher_scoring(run: Callable[[np.ndarray], Innovations | None], x: np.ndarray,
+                    cur: Innovations, *, h: Callable[[np.ndarray], np.ndarray], max_iter: int,
+                    tol: float, tries: int, grow: float, lam_min: float,
+                    trial: Callable[[np.ndarray, np.ndarray], np.ndarray] = np.add,
+                    ) -> tuple[np.ndarray, float]:
+    """Minimise −ln L = ½ Σ (ν²/S + ln 2πS) over x, ``run(x)`` giving (ν, S) (None: −ln L
+    = ∞), from x with ``cur = run(x)``, by Fisher scoring with Levenberg–Marquardt damping:
+    with ∂ν, ∂S by forward differences (steps ``h(x)``),
+
+        g = Σ ν/S ∂ν + ½ (1/S − ν²/S²) ∂S,   F = Σ ∂ν ∂νᵀ/S + ½ ∂S ∂Sᵀ/S²,
+        (F + λ diag F) δ = −g,  x ← ``trial(x, δ)`` if −ln L falls (λ /= 4, at least
+        ``lam_min``), else λ ×= ``grow``, up to ``tries`` times;
+
+    until a step gains less than ``tol`` nats or after ``max_iter`` steps. Returns the
+    point and its −ln L (:func:`estimate_noise`, :func:`refine_likelihood`)."""
+    best = _nll(*cur)
+    lam = 1e-2
+    k = x.shape[0]
+    for _ in range(max_iter):
+        nu, S = cur
+        hx = h(x)
+        dnu = np.zeros((nu.shape[0], k))
+        dS = np.zeros((nu.shape[0], k))
+        for i in range(k):
+            d = np.zeros(k)
+            d[i] = hx[i]
+            out = run(x + d)
+            if out is not None:
+                dnu[:, i] = (out[0] - nu) / hx[i]
+                dS[:, i] = (out[1] - S) / hx[i]
+        g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)     # ∂(−ln L)/∂x
+        a = dnu / np.sqrt(S)[:, None]
+        b = dS / S[:, None]
+        F = a.T @ a + 0.5 * b.T @ b                                          # Fisher information
+        gain = 0.0
+        for _ in range(tries):
+            try:
+                step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                lam *= grow
+                continue
+            xt = trial(x, step)
+            out = run(xt)
+            value = _nll(*out) if out is not None else math.inf
+            if out is not None and value < best:
+                gain = best - value
+                x, cur, best = xt, out, value
+                lam = max(lam / 4.0, lam_min)
+                break
+            lam *= grow
+        if gain < tol:
+            break
+    return x, best
+
+
 #: the starts of :func:`estimate_noise`, as multiples of its ``scale``
 NOISE_STARTS = (1.0, 1e-2)
 
@@ -965,7 +1023,7 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
     lo, hi = math.log(scale) - 35.0, math.log(scale) + 12.0
     evals = 0
 
-    def run(x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def run(x: np.ndarray) -> Innovations | None:
         nonlocal evals
         evals += 1
         q1, q2, r = np.exp(np.clip(x, lo, hi))
@@ -977,46 +1035,11 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
         nu, S = nu[WARMUP:], S[WARMUP:]
         return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
 
-    def climb(x: np.ndarray, cur: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, float]:
-        best = _nll(*cur)
-        lam = 1e-2
-        h = 1e-3
-        for _ in range(max_iter):
-            nu, S = cur
-            gain = 0.0
-            dnu = np.empty((nu.shape[0], 3))
-            dS = np.empty((nu.shape[0], 3))
-            for i in range(3):
-                d = np.zeros(3)
-                d[i] = h
-                out = run(x + d)
-                if out is None:
-                    dnu[:, i] = 0.0
-                    dS[:, i] = 0.0
-                    continue
-                dnu[:, i] = (out[0] - nu) / h
-                dS[:, i] = (out[1] - S) / h
-            g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)   # ∂(−ln L)/∂x
-            a = dnu / np.sqrt(S)[:, None]
-            b = dS / S[:, None]
-            F = a.T @ a + 0.5 * b.T @ b                                        # Fisher information
-            improved = False
-            for _ in range(8):
-                step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
-                step = np.clip(step, -3.0, 3.0)
-                trial = np.clip(x + step, lo, hi)
-                out = run(trial)
-                value = _nll(*out) if out is not None else math.inf
-                if out is not None and value < best:
-                    gain = best - value
-                    x, cur, best = trial, out, value
-                    lam = max(lam / 4.0, 1e-6)
-                    improved = True
-                    break
-                lam *= 8.0
-            if not improved or gain < 1e-3:
-                break
-        return x, best
+    def climb(x: np.ndarray, cur: Innovations) -> tuple[np.ndarray, float]:
+        return _fisher_scoring(
+            run, x, cur, h=lambda x: np.full(3, 1e-3), max_iter=max_iter, tol=1e-3, tries=8,
+            grow=8.0, lam_min=1e-6,
+            trial=lambda x, step: np.clip(x + np.clip(step, -3.0, 3.0), lo, hi))
 
     found: tuple[np.ndarray, float] | None = None
     starts = [np.log([scale * f * 0.1, scale * f, scale * f]) for f in NOISE_STARTS]
@@ -1177,7 +1200,7 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     x[nt:] = np.maximum(x[nt:], math.log(max(noise.r, 1e-300)) - 20.0)
     evals = 0
 
-    def run(x: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def run(x: np.ndarray) -> Innovations | None:
         nonlocal evals
         evals += 1
         q = _unpack(x[:nt], n1, n2)
@@ -1196,43 +1219,14 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     if cur is None:
         msg = 'the IMM with the identified model diverges on the training data'
         raise IdentifyError(msg)
-    best = _nll(*cur)
-    lam = 1e-2
-    k = x.shape[0]
-    for _ in range(max_iter):
-        nu, S = cur
+
+    def steps(x: np.ndarray) -> np.ndarray:
         h = 1e-4 * np.maximum(np.abs(x), 1e-3)
         h[nt:] = 1e-3
-        dnu = np.zeros((nu.shape[0], k))
-        dS = np.zeros((nu.shape[0], k))
-        for i in range(k):
-            d = np.zeros(k)
-            d[i] = h[i]
-            out = run(x + d)
-            if out is not None:
-                dnu[:, i] = (out[0] - nu) / h[i]
-                dS[:, i] = (out[1] - S) / h[i]
-        g = dnu.T @ (nu / S) + 0.5 * dS.T @ (1.0 / S - nu ** 2 / S ** 2)     # ∂(−ln L)/∂x
-        a = dnu / np.sqrt(S)[:, None]
-        b = dS / S[:, None]
-        F = a.T @ a + 0.5 * b.T @ b                                          # Fisher information
-        gain = 0.0
-        for _ in range(10):
-            try:
-                step = -np.linalg.solve(F + lam * np.diag(np.diag(F) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                lam *= 6.0
-                continue
-            out = run(x + step)
-            value = _nll(*out) if out is not None else math.inf
-            if out is not None and value < best:
-                gain = best - value
-                x, cur, best = x + step, out, value
-                lam = max(lam / 4.0, 1e-7)
-                break
-            lam *= 6.0
-        if gain < 1e-2:
-            break
+        return h
+
+    x, best = _fisher_scoring(run, x, cur, h=steps, max_iter=max_iter, tol=1e-2, tries=10,
+                              grow=6.0, lam_min=1e-7)
     q1, q2, r = (float(v) for v in np.exp(x[nt:]))
     return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
 
