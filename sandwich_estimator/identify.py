@@ -1577,9 +1577,12 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
         m = n_train - WARMUP
         near = [g for g, c in profile.gains if 0.5 * m * math.log(c / c_min) <= 1.92]
         lowest = l1_gain(profile.fit.params)
-        kept = ('(kept)' if (choice is None or not choice.kept) and refined is None else
-                f"({l1_gain(p):.3g} kept by the imm's likelihood)" if refined is None else
-                f"({l1_gain(p):.3g} after the imm's likelihood chose and refined it)")
+        if refined is not None:
+            kept = f"({l1_gain(p):.3g} after the imm's likelihood chose and refined it)"
+        elif choice is not None and choice.kept:
+            kept = f"({l1_gain(p):.3g} kept by the imm's likelihood)"
+        else:
+            kept = '(kept)'
         warnings.append(
             f"weak gain split: the search first ran away along it (L2's numerator to "
             f'{split0:.3g}, ô ≈ 0); held at {len(profile.gains)} values of L1\'s DC gain, the '
