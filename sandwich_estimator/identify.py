@@ -35,7 +35,8 @@ whose ``imm`` innovations are the most likely (the ``imm`` filters the zone cons
 so its likelihood counts L1's process noise, which the equation error leaves out). The
 fit of the other criterion (below) is a candidate of that choice as well. Where the
 profile was needed, the kept model is then refined by the ``imm``'s likelihood itself
-(:func:`refine_likelihood`).
+(:func:`refine_likelihood`), from it and from it rescaled along the split and across the
+criterion's band (:func:`refine_along_split`): the most likely end is kept.
 
 **Noise.** The equation error is the maximum-likelihood criterion when the noise enters
 L2 (process noise, the output noise coloured by L2's poles). When the output noise is
@@ -1066,6 +1067,9 @@ def estimate_noise(p: SandwichParams, u: np.ndarray, y: np.ndarray, *, scale: fl
 SPLIT_FACTORS = (0.6, 0.8, 1.25, 1.5, 1.8)
 #: candidates whose L1 gains differ by less than this (relative) are the same minimum
 SPLIT_DISTINCT = 0.02
+#: a gain of the criterion's band is a start of :func:`refine_along_split` unless it lies this
+#: close (relative) to a start already there
+BAND_DISTINCT = 0.1
 #: another minimum replaces the criterion's own if its imm −ln L is lower by more (nats)
 SPLIT_MARGIN = 5.0
 
@@ -1189,9 +1193,11 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     10⁻⁷; 10⁻³ on the noise logs), a step kept only if −ln L falls, until it falls by less
     than 0.01 nats. Unstable L1 or L2 and a diverging filter count as −ln L = ∞.
     :func:`identify` uses it where the equation error cannot fix the gain split (its
-    profile was needed): on xaxis_high_noise it moves the MKF from 1.94× to 1.23× the
-    true model's and D1 from −41 % to −7 %. Elsewhere it is not used: over the 40 test
-    records it met the MKF goal on 6 against ``identify``'s 10 (doc/limits.md).
+    profile was needed), from several starts (:func:`refine_along_split`): on
+    xaxis_high_noise it moves the MKF from 1.94× to 1.10× the true model's and D1 from
+    −41 % to −1.4 %. Elsewhere it is not used: as the last step from ``identify``'s model
+    on the 40 test records it met the MKF goal on 6 against ``identify``'s 10
+    (doc/limits.md).
     """
     n1, n2 = p.n1, p.n2
     theta = _pack(p)
@@ -1229,6 +1235,57 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
                               grow=6.0, lam_min=1e-7)
     q1, q2, r = (float(v) for v in np.exp(x[nt:]))
     return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
+
+
+class Refinement(NamedTuple):
+    """What :func:`refine_along_split` found."""
+
+    params: SandwichParams
+    noise: NoiseEstimate               #: the ``imm``'s noise at the kept optimum
+    factor: float                      #: the start it came from (1: the model itself)
+    ends: list[tuple[float, float, float]]   #: per start: (factor, L1 gain at its end, −ln L)
+
+
+def refine_along_split(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y: np.ndarray,
+                       *, scale: float, factors: Sequence[float] = SPLIT_FACTORS,
+                       tick: Callable[[], None] | None = None) -> Refinement:
+    """:func:`refine_likelihood` from ``p`` (with ``noise``) and from ``p`` rescaled along
+    the gain split by each of ``factors`` (L1's DC gain held at that multiple of its own,
+    the equation error refined 60 steps, the ``imm``'s noise fitted there); the most
+    likely end is kept.
+
+    The likelihood has several optima along the split where the criterion cannot fix it,
+    and the climb from the model alone stops at the nearest. On xaxis_high_noise (seed 0),
+    from the armax fit (L1's gain 0.534), it stopped at 0.675 (D1 −6.6 %, the MKF 1.23×
+    the true model's), while the start with the gain held at 1.8× ends at 0.721, 8.1 nats
+    more likely (D1 −1.4 %, 1.10×); on seeds 1 and 8 of that row likewise (3.24 → 1.01×,
+    1.45 → 0.97×), seed 5 stays at 3.29×. The optima can be close: on seed 0 another, at
+    1.19 (D1 +36 %), is 0.7 nats behind, on seed 8 one at 0.269 (D1 −66 %) 0.1 nats.
+    ``tick`` is called after each start.
+    """
+    g0 = l1_gain(p)
+    best: tuple[SandwichParams, NoiseEstimate, float] | None = None
+    ends: list[tuple[float, float, float]] = []
+    for f in (1.0, *factors):
+        try:
+            if f == 1.0:
+                start, start_noise = p, noise
+            else:
+                start = refine_projected(_scaled(p, f), u, y, max_iter=60, gain=f * g0).params
+                start_noise = estimate_noise(start, u, y, scale=scale, kind='imm')
+            q, im = refine_likelihood(start, start_noise, u, y)
+        except IdentifyError:
+            q = None
+        if q is not None and not degenerate(q) and math.isfinite(im.nll):
+            ends.append((f, l1_gain(q), im.nll))
+            if best is None or im.nll < best[1].nll:
+                best = (q, im, f)
+        if tick is not None:
+            tick()
+    if best is None:
+        msg = "the imm's likelihood could not be refined from any start along the split"
+        raise IdentifyError(msg)
+    return Refinement(best[0], best[1], best[2], ends)
 
 
 def equation_error(p: SandwichParams, u: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -1424,9 +1481,21 @@ class Identification:
         if not ref:
             return []
         g0, g1, v0, v1 = ref
+        factor = float(self.extra.get('likelihood_start', 1.0))
+        start = ('the model itself' if factor == 1.0 else
+                 f"the model with L1's DC gain held at {factor * g0:.3g}")
+        ends = self.extra.get('likelihood_ends') or []
+        rivals = [(v, g) for _, g, v in ends if abs(g / g1 - 1.0) > SPLIT_DISTINCT]
+        rival = ''
+        if rivals:
+            v, g = min(rivals)
+            rival = f'; the next optimum: gain {g:.3g}, {v - v1:.1f} nats behind'
         return [(f"refined by the imm's innovation likelihood, every parameter and the noise "
-                 f"together (the criterion cannot fix the split here): L1's DC gain {g0:.3g} "
-                 f'→ {g1:.3g}, −ln L {v0:.1f} → {v1:.1f}')]
+                 f'together (the criterion cannot fix the split here), from {len(ends)} starts '
+                 f'along the split (the model; it rescaled by '
+                 f'{SPLIT_FACTORS[0]:g} … {SPLIT_FACTORS[-1]:g} and to the gains of the '
+                 f"criterion's band): the most likely end from {start}, L1's DC gain "
+                 f'{g0:.3g} → {g1:.3g}, −ln L {v0:.1f} → {v1:.1f}{rival}')]
 
     def _split_lines(self) -> list[str]:
         scores = self.extra.get('split_scores')
@@ -1540,17 +1609,35 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
             chosen, kind = choice.fit, choice.kinds[choice.kept]
             p = chosen.params
     refined: tuple[float, float, float, float] | None = None
+    refinement: Refinement | None = None
+    near: list[float] = []
+    if profile is not None:
+        # the gains whose criterion is within the 95 % likelihood-ratio band of the best
+        # (the equation error taken as a Gaussian likelihood: ½ N ln(c / c_min) ≤ 1.92)
+        c_min = min(c for _, c in profile.gains)
+        m = n_train - WARMUP
+        near = [g for g, c in profile.gains if 0.5 * m * math.log(c / c_min) <= 1.92]
     if profile is not None and choice is not None and choice.imm_noise is not None:
-        # the equation error cannot fix the split here: the imm's likelihood refines it
-        total += 1
+        # the equation error cannot fix the split here: the imm's likelihood refines it,
+        # from the model rescaled along the split and across the criterion's band
+        g_p = l1_gain(p)
+        factors = list(SPLIT_FACTORS)
+        for g in near:
+            f = g / g_p
+            if f > 0 and all(abs(f / h - 1.0) > BAND_DISTINCT for h in (1.0, *factors)):
+                factors.append(f)
+        total += 1 + len(factors)
         try:
-            q, im = refine_likelihood(p, choice.imm_noise, ut, yt)
+            refinement = refine_along_split(p, choice.imm_noise, ut, yt, scale=scale,
+                                            factors=factors, tick=tick)
         except IdentifyError:
-            q = None
-        if q is not None and not degenerate(q) and im.nll < choice.imm_noise.nll:
-            refined = (l1_gain(p), l1_gain(q), choice.imm_noise.nll, im.nll)
-            p = q
-        tick()
+            refinement = None
+        if refinement is not None and refinement.noise.nll < choice.imm_noise.nll:
+            refined = (l1_gain(p), l1_gain(refinement.params), choice.imm_noise.nll,
+                       refinement.noise.nll)
+            p = refinement.params
+        else:
+            refinement = None
     r = respond(p, ut)
     if np.count_nonzero(r.zone == 1) < 2 or np.count_nonzero(r.zone == 3) < 2:
         msg = ('the identified backlash input ô never moves through the backlash in both '
@@ -1571,11 +1658,6 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
     warnings = []
     split = l2_split(p)
     if profile is not None and not degenerate(p):
-        # the gains whose criterion is within the 95 % likelihood-ratio band of the best
-        # (the equation error taken as a Gaussian likelihood: ½ N ln(c / c_min) ≤ 1.92)
-        c_min = min(c for _, c in profile.gains)
-        m = n_train - WARMUP
-        near = [g for g, c in profile.gains if 0.5 * m * math.log(c / c_min) <= 1.92]
         lowest = l1_gain(profile.fit.params)
         if refined is not None:
             kept = f"({l1_gain(p):.3g} after the imm's likelihood chose and refined it)"
@@ -1612,7 +1694,9 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
                **({'split_scores': choice.scores, 'split_kept': choice.kept,
                    'split_kinds': choice.kinds, 'split_minima': choice.minima}
                   if choice is not None else {}),
-               **({'likelihood_refined': refined} if refined is not None else {})},
+               **({'likelihood_refined': refined, 'likelihood_start': refinement.factor,
+                   'likelihood_ends': refinement.ends}
+                  if refined is not None and refinement is not None else {})},
         warnings=tuple(warnings))
 
 

@@ -294,16 +294,7 @@ BACKLASH_CASES = [
     'motor3_load2_low', 'motor3_load2_mid']
 MKF_CASES = [
     'xaxis_low_noise', 'xaxis_square_sine',
-    pytest.param('xaxis_high_noise', marks=pytest.mark.xfail(strict=False, reason=
-        # not strict: which gain of the flat band is kept rests on differences of 0.05 %
-        # in the criterion, which another machine's rounding may move
-        "≈ 1.23× (6.7× before the split profile, 1.8–1.9× before the imm's likelihood "
-        "refined the model there; that likelihood's maximum near the truth, 8 nats higher, "
-        'has 1.11×); the method, not the record: the '
-        'equation error is flat along the split here (95 % band: L1 gains 0.28–1.57, the '
-        "truth's 0.81; held at 0.5×, 1× and 2× the truth's, the MKF is 2.7×, 0.95× and "
-        "5.0×), while the bound on D is 1.3–8.3 % with L1's process noise known and "
-        'models drawn from it reach ≤ 1.2× in 79–100 % of draws')),
+    'xaxis_high_noise',
     pytest.param('paper_sim', marks=_xfail(
         "≈ 2×: D1 is not identifiable from 1400 samples at the paper's noise (bound ≥ 48 %); "
         'models drawn from the bound reach ≤ 1.2× in 33–80 % of draws')),
@@ -341,7 +332,7 @@ def test_a_weak_gain_split_is_warned_of_with_its_band(identified: Any, name: str
     along it (b22 ≈ 6e4, ô ≈ 0), and the profile along L1's DC gain brings the model back
     (a lower equation error), with a warning that gives the band of gains the criterion
     cannot tell apart (measured 0.277 … 1.57, the truth's 0.808, lowest 0.578; the imm's
-    likelihood keeps the armax fit's 0.534 and refines it to 0.675); every other row fixes
+    likelihood keeps the armax fit's 0.534 and refines it to 0.721); every other row fixes
     the split (|b2j| ≤ 0.7) and gets no warning."""
     c = identified(name)
     p = SandwichParams.from_model(c.model)
@@ -440,16 +431,25 @@ def test_where_the_criterion_cannot_fix_the_split_the_imm_likelihood_refines_the
         identified: Any) -> None:
     """xaxis_high_noise: after the split profile and the imm's choice (the armax fit, L1's
     gain 0.534, D1 −41 %, MKF 1.94× the true model's), every parameter and the noise are
-    refined by the imm's likelihood: −ln L falls by 36 nats, L1's gain goes to 0.675 (the
-    truth's 0.808), D1 to −7 % and the MKF to 1.23×. On a row that fixes the split there
-    is no refinement."""
+    refined by the imm's likelihood, from ten starts along the split: −ln L falls by 44
+    nats, L1's gain goes to 0.721 (the truth's 0.808), D1 to −1.4 % and the MKF to 1.10×.
+    From the model alone the climb stopped at 0.675, 8.1 nats less likely (D1 −6.6 %,
+    1.23×);
+    another optimum, at 1.19 (D1 +36 %), is 0.7 nats behind, and the summary says so. On
+    a row that fixes the split there is no refinement."""
     c = identified('xaxis_high_noise')
     g0, g1, before, after = c.extra['likelihood_refined']
     assert after < before - 20.0 and g1 > g0
-    assert any(line.startswith("refined by the imm's innovation likelihood") for line in c.summary)
+    ends = c.extra['likelihood_ends']
+    assert len(ends) >= 6 and after == min(v for _, _, v in ends)
+    own = [v for f, _, v in ends if f == 1.0]                  # the climb from the model itself
+    assert own and own[0] > after + 5.0
+    [line] = [line for line in c.summary if line.startswith("refined by the imm's innovation")]
+    m = re.search(r'the next optimum: gain ([\d.]+), ([\d.]+) nats behind', line)
+    assert m and float(m.group(1)) > 1.4 * g1, line
     comp = compare_with_truth(c.model, c.truth, c.u, c.y, n_train=c.n_train, x_true=c.x)
-    assert abs(comp.backlash_error['D1']) < 0.15, comp.lines()
-    assert comp.mkf_ratio is not None and comp.mkf_ratio < 1.5, comp.lines()
+    assert abs(comp.backlash_error['D1']) < 0.05, comp.lines()
+    assert comp.mkf_ratio is not None and comp.mkf_ratio < 1.2, comp.lines()
     for name in ('xaxis_square_sine', 'motor1_load3_mid', 'paper_sim'):
         extra = identified(name).extra
         assert 'likelihood_refined' not in extra and 'split_profile' not in extra
