@@ -7,7 +7,7 @@ records (the shipped bags, and bags of the further models written the same way, 
 where they do not, the test is a strict xfail whose reason says how far and why, so it
 fails loudly the day the figure is reached. They are single records: over seeds 0–9 the
 fit held on all 80 records, the backlash within 10 % on 45 of the 60 at the low and
-middle levels, and the MKF ratio, dominated by x22, within 1.2 on 16 of the 80
+middle levels, and the MKF ratio, dominated by x22, within 1.2 on 19 of the 80
 (doc/limits.md has them per row and seed).
 """
 
@@ -431,7 +431,7 @@ def test_where_the_criterion_cannot_fix_the_split_the_imm_likelihood_refines_the
         identified: Any) -> None:
     """xaxis_high_noise: after the split profile and the imm's choice (the armax fit, L1's
     gain 0.534, D1 −41 %, MKF 1.94× the true model's), every parameter and the noise are
-    refined by the imm's likelihood, from ten starts along the split: −ln L falls by 44
+    refined by the imm's likelihood, from nine starts along the split: −ln L falls by 44
     nats, L1's gain goes to 0.721 (the truth's 0.808), D1 to −1.4 % and the MKF to 1.10×.
     From the model alone the climb stopped at 0.675, 8.1 nats less likely (D1 −6.6 %,
     1.23×);
