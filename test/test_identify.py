@@ -288,7 +288,8 @@ BACKLASH_CASES = [
         'D1 +16 % (D2 +7 %). The Cramér–Rao bound on D1 is 3.7–10.9 % (1σ), but D1 lies '
         "between −24 % and +16 % over seeds 0–4, records simulated from identify's model "
         "spread it by 15 % (1σ), and the imm likelihood's maximum on this record, Q free in "
-        "identify's family (which holds the truth's here), has D1 +20 … +29 % (+4.9 % with "
+        "identify's family (which holds the truth's here), has D1 +20 … +32 %, the particle "
+        "filter's likelihood agreeing (+4.9 % with "
         "the truth's Q given up to a scale): with the noise levels to be fitted, the record "
         'does not pin D1 to 10 % (doc/limits.md)')),
     'motor3_load2_low', 'motor3_load2_mid']
