@@ -76,9 +76,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -1237,6 +1239,14 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
 
 
+def _cpus() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                  # not on Linux
+        return os.cpu_count() or 1
+
+
 class Refinement(NamedTuple):
     """What :func:`refine_along_split` found."""
 
@@ -1248,6 +1258,7 @@ class Refinement(NamedTuple):
 
 def refine_along_split(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y: np.ndarray,
                        *, scale: float, factors: Sequence[float] = SPLIT_FACTORS,
+                       workers: int | None = None,
                        tick: Callable[[], None] | None = None) -> Refinement:
     """:func:`refine_likelihood` from ``p`` (with ``noise``) and from ``p`` rescaled along
     the gain split by each of ``factors`` (L1's DC gain held at that multiple of its own,
@@ -1261,27 +1272,46 @@ def refine_along_split(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y
     more likely (D1 −1.4 %, 1.10×); on seeds 1 and 8 of that row likewise (3.24 → 1.01×,
     1.45 → 0.97×), seed 5 stays at 3.29×. The optima can be close: on seed 0 another, at
     1.19 (D1 +36 %), is 0.7 nats behind, on seed 8 one at 0.269 (D1 −66 %) 0.1 nats.
-    ``tick`` is called after each start.
+    The climbs run in ``workers`` threads (default: the CPUs this process may use); the
+    result does not depend on their number. ``tick`` is called after each climb.
     """
     g0 = l1_gain(p)
-    best: tuple[SandwichParams, NoiseEstimate, float] | None = None
-    ends: list[tuple[float, float, float]] = []
-    for f in (1.0, *factors):
+    starts = (1.0, *factors)
+
+    def climb(f: float) -> tuple[SandwichParams, NoiseEstimate] | None:
         try:
             if f == 1.0:
                 start, start_noise = p, noise
             else:
                 start = refine_projected(_scaled(p, f), u, y, max_iter=60, gain=f * g0).params
                 start_noise = estimate_noise(start, u, y, scale=scale, kind='imm')
-            q, im = refine_likelihood(start, start_noise, u, y)
+            return refine_likelihood(start, start_noise, u, y)
         except IdentifyError:
-            q = None
-        if q is not None and not degenerate(q) and math.isfinite(im.nll):
+            return None
+
+    # the climbs are independent and spend their time in the imm's C run, which ctypes
+    # calls without the GIL: threads run them side by side, each with the same result
+    results: list[tuple[SandwichParams, NoiseEstimate] | None] = [None] * len(starts)
+    workers = max(1, min(len(starts), workers or _cpus()))
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
+        futures = {pool.submit(climb, f): i for i, f in enumerate(starts)}
+        for fut in as_completed(futures):
+            results[futures[fut]] = fut.result()
+            if tick is not None:
+                tick()
+    finally:                                # on an error or Ctrl-C: no climb not yet begun
+        pool.shutdown(wait=True, cancel_futures=True)
+    best: tuple[SandwichParams, NoiseEstimate, float] | None = None
+    ends: list[tuple[float, float, float]] = []
+    for f, found in zip(starts, results):
+        if found is None:
+            continue
+        q, im = found
+        if not degenerate(q) and math.isfinite(im.nll):
             ends.append((f, l1_gain(q), im.nll))
             if best is None or im.nll < best[1].nll:
                 best = (q, im, f)
-        if tick is not None:
-            tick()
     if best is None:
         msg = "the imm's likelihood could not be refined from any start along the split"
         raise IdentifyError(msg)

@@ -456,6 +456,28 @@ def test_where_the_criterion_cannot_fix_the_split_the_imm_likelihood_refines_the
         assert 'likelihood_refined' not in extra and 'split_profile' not in extra
 
 
+def test_the_refinement_along_the_split_keeps_the_most_likely_end_whatever_the_threads(
+        ) -> None:
+    """refine_along_split climbs from the model and from it rescaled (here by 0.7 and 1.4);
+    every end is listed, the most likely is kept, and one thread or three give the same
+    numbers (the climbs are independent)."""
+    m = load_model('xaxis').with_noise(Q=1e-4, R=1e-3)
+    u = excitation_input('square_sine', 1500)
+    y = simulate(m, u, seed=4).y
+    p0 = SandwichParams.from_model(normalise(m).model)
+    scale = float(np.var(ident_mod.equation_error(p0, u, y)[ident_mod.WARMUP:]))
+    noise = ident_mod.estimate_noise(p0, u, y, scale=scale, kind='imm')
+    ticks: list[int] = []
+    one = ident_mod.refine_along_split(p0, noise, u, y, scale=scale, factors=(0.7, 1.4),
+                                       workers=1, tick=lambda: ticks.append(1))
+    three = ident_mod.refine_along_split(p0, noise, u, y, scale=scale, factors=(0.7, 1.4),
+                                         workers=3)
+    assert len(ticks) == 3 and [f for f, _, _ in one.ends] == [1.0, 0.7, 1.4]
+    assert one.ends == three.ends and one.factor == three.factor
+    assert np.array_equal(ident_mod._pack(one.params), ident_mod._pack(three.params))
+    assert one.noise.nll == min(v for _, _, v in one.ends) <= noise.nll
+
+
 def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:
     m = load_model('xaxis').with_noise(Q=1e-6, R=1e-4)
     u = excitation_input('square_sine', 2000)
