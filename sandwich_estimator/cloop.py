@@ -24,6 +24,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -222,13 +223,32 @@ def loop() -> Callable[..., tuple[float, float]] | None:
     return fn
 
 
+#: one build at a time (see :func:`built`)
+_BUILD_LOCK = threading.Lock()
+
+
 def built(state: dict[str, Any], what: str, source: str, stem: str,
           load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str) -> Any:
     """What ``load_fn`` makes of the shared object of ``source``, or None; built on the first
     call on this machine and cached (``stem`` names the file), loaded once per process into
     ``state['loop']``, with ``state['reason']`` saying why not.  A fresh build must pass
     ``check`` ('' when it gives the Python code's numbers, else what differs); one that does
-    not is kept aside as ``.rejected`` and never loaded."""
+    not is kept aside as ``.rejected`` and never loaded. Thread-safe: a thread that asks
+    while another builds waits for it (else it would get None, the Python code, meanwhile).
+    """
+    if disabled():
+        state['reason'] = 'SANDWICH_NO_CC is set'
+        return None
+    loop_ = state.get('loop')
+    if loop_ is not None:
+        return loop_
+    with _BUILD_LOCK:
+        return _built(state, what, source, stem, load_fn, check, promise)
+
+
+def _built(state: dict[str, Any], what: str, source: str, stem: str,
+           load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str) -> Any:
+    """:func:`built`'s work, under its lock."""
     if disabled():
         state['reason'] = 'SANDWICH_NO_CC is set'
         return None

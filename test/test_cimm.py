@@ -173,3 +173,28 @@ def test_a_c_step_that_misses_the_numpy_step_is_rejected_once_built(
     monkeypatch.setattr(cimm, '_STATE', {})               # another process: not rebuilt
     assert cimm.kernel() is None and str(rejected) in (cimm.why_not() or '')
     assert not cloop.disabled()
+
+
+@needs_c
+def test_threads_asking_for_the_c_step_at_once_all_get_it() -> None:
+    """identify's refinement climbs in threads: in a fresh process, eight threads that ask
+    for the C step at the same moment all get the same one (the loader takes a lock; a
+    thread that came while another loaded would otherwise get None, the numpy step)."""
+    import subprocess
+    import sys
+
+    code = (
+        'import threading\n'
+        'from sandwich_estimator import cimm\n'
+        'got = []\n'
+        'gate = threading.Barrier(8)\n'
+        'def ask():\n'
+        '    gate.wait()\n'
+        '    got.append(cimm.kernel())\n'
+        'threads = [threading.Thread(target=ask) for _ in range(8)]\n'
+        'for t in threads: t.start()\n'
+        'for t in threads: t.join()\n'
+        'print(len(got), sum(k is None for k in got), len({id(k) for k in got}))\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120, check=True).stdout.split()
+    assert out == ['8', '0', '1'], out
