@@ -248,10 +248,7 @@ def built(state: dict[str, Any], what: str, source: str, stem: str,
 
 def _built(state: dict[str, Any], what: str, source: str, stem: str,
            load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str) -> Any:
-    """:func:`built`'s work, under its lock."""
-    if disabled():
-        state['reason'] = 'SANDWICH_NO_CC is set'
-        return None
+    """:func:`built`'s work, under its lock (``SANDWICH_NO_CC`` already checked there)."""
     if 'loop' not in state:
         state['loop'] = None
         cc = compiler()

@@ -748,6 +748,14 @@ def _scaled(p: SandwichParams, s: float) -> SandwichParams:
     return SandwichParams(p.a1, p.b1 * s, p.m2, p.D1 * s, p.D2 * s, p.a2, p.b2)
 
 
+def held_along_split(p: SandwichParams, f: float, u: np.ndarray, y: np.ndarray) -> Fit:
+    """``p`` rescaled along the gain split by ``f`` (:func:`_scaled`) and refined by the
+    equation error for 60 steps with L1's DC gain held at ``f`` times its own: a start
+    away from ``p`` along the split (:func:`split_candidates`,
+    :func:`refine_along_split`)."""
+    return refine_projected(_scaled(p, f), u, y, max_iter=60, gain=f * l1_gain(p))
+
+
 def _projected_cost(p: SandwichParams, u: np.ndarray, y: np.ndarray) -> float:
     """Mean ε² of the key-term equation error with L2 re-solved by least squares."""
     mask = np.zeros(y.shape[0])
@@ -1088,10 +1096,9 @@ def split_candidates(fit: Fit, u: np.ndarray, y: np.ndarray, *,
     """
     out = [fit]
     p = fit.params
-    g0 = l1_gain(p)
     for f in SPLIT_FACTORS:
         try:
-            held = refine_projected(_scaled(p, f), u, y, max_iter=60, gain=f * g0)
+            held = held_along_split(p, f, u, y)
             free = refine_projected(held.params, u, y, max_iter=100)
         except IdentifyError:
             free = None
@@ -1275,7 +1282,6 @@ def refine_along_split(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y
     The climbs run in ``workers`` threads (default: the CPUs this process may use); the
     result does not depend on their number. ``tick`` is called after each climb.
     """
-    g0 = l1_gain(p)
     starts = (1.0, *factors)
 
     def climb(f: float) -> tuple[SandwichParams, NoiseEstimate] | None:
@@ -1283,7 +1289,7 @@ def refine_along_split(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y
             if f == 1.0:
                 start, start_noise = p, noise
             else:
-                start = refine_projected(_scaled(p, f), u, y, max_iter=60, gain=f * g0).params
+                start = held_along_split(p, f, u, y).params
                 start_noise = estimate_noise(start, u, y, scale=scale, kind='imm')
             return refine_likelihood(start, start_noise, u, y)
         except IdentifyError:
@@ -1657,17 +1663,15 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
             if f > 0 and all(abs(f / h - 1.0) > BAND_DISTINCT for h in (1.0, *factors)):
                 factors.append(f)
         total += 1 + len(factors)
-        try:
-            refinement = refine_along_split(p, choice.imm_noise, ut, yt, scale=scale,
-                                            factors=factors, tick=tick)
-        except IdentifyError:
-            refinement = None
-        if refinement is not None and refinement.noise.nll < choice.imm_noise.nll:
-            refined = (l1_gain(p), l1_gain(refinement.params), choice.imm_noise.nll,
-                       refinement.noise.nll)
-            p = refinement.params
-        else:
-            refinement = None
+        climbed: Refinement | None = None
+        with contextlib.suppress(IdentifyError):
+            climbed = refine_along_split(p, choice.imm_noise, ut, yt, scale=scale,
+                                         factors=factors, tick=tick)
+        if climbed is not None and climbed.noise.nll < choice.imm_noise.nll:
+            refinement = climbed
+            refined = (l1_gain(p), l1_gain(climbed.params), choice.imm_noise.nll,
+                       climbed.noise.nll)
+            p = climbed.params
     r = respond(p, ut)
     if np.count_nonzero(r.zone == 1) < 2 or np.count_nonzero(r.zone == 3) < 2:
         msg = ('the identified backlash input ô never moves through the backlash in both '
@@ -1726,7 +1730,7 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
                   if choice is not None else {}),
                **({'likelihood_refined': refined, 'likelihood_start': refinement.factor,
                    'likelihood_ends': refinement.ends}
-                  if refined is not None and refinement is not None else {})},
+                  if refinement is not None else {})},
         warnings=tuple(warnings))
 
 

@@ -6,7 +6,7 @@ Run:  .venv/bin/python scripts/identify_bounds/modes.py [--row ROW] [--start F].
 For each seed (default 0 1 5 6 8) of the row (default xaxis_square_sine, the X axis at the
 middle noise level; records as rows.py builds them), from each start F (default 1.0 and
 0.42: the normalised truth rescaled along the split to F times L1's DC gain and refined by
-the equation error with that gain held, identify.refine_projected), the imm's innovation
+the equation error with that gain held, identify.held_along_split), the imm's innovation
 likelihood on the training part is maximised over every parameter and the noise
 (identify.refine_likelihood). Printed per start: where it ends (L1's gain over the truth's,
 D1 error, the MKF ratio of identify.compare_with_truth with the noise refitted for the MKF
@@ -35,15 +35,14 @@ from rows import build_row
 from sandwich_estimator.identify import (
     WARMUP,
     SandwichParams,
-    _scaled,
     compare_with_truth,
     equation_error,
     estimate_noise,
+    held_along_split,
     identify,
     l1_gain,
     normalise,
     refine_likelihood,
-    refine_projected,
 )
 from sandwich_estimator.particle import ParticleConfig, ParticleFilter
 
@@ -107,8 +106,7 @@ def main() -> int:
                                  velocity_scale=r.truth.velocity_scale).params
                 scale = float(np.var(equation_error(start, ut, yt)[WARMUP:]))
             else:
-                start = refine_projected(_scaled(truth, f), ut, yt, max_iter=60,
-                                         gain=f * g0).params
+                start = held_along_split(truth, f, ut, yt).params
                 scale = float(np.var(yt)) * 1e-3
             mk = estimate_noise(start, ut, yt, scale=scale)
             im = estimate_noise(start, ut, yt, scale=scale, kind='imm', start=mk)
