@@ -1200,7 +1200,10 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     together, by Fisher scoring with Levenberg–Marquardt damping as in
     :func:`estimate_noise`: ∂ν, ∂S by forward differences (h = 10⁻⁴ |θi|, at least
     10⁻⁷; 10⁻³ on the noise logs), a step kept only if −ln L falls, until it falls by less
-    than 0.01 nats. Unstable L1 or L2 and a diverging filter count as −ln L = ∞.
+    than 0.01 nats. Unstable L1 or L2 and a diverging filter count as −ln L = ∞. The
+    noise logs stay within the range :func:`estimate_noise` searches, 35 below and 12
+    above the start's largest level (unbounded, on paper_sim q1 ran down to 0 and r to
+    10⁻³²⁰, and from another start a level overflowed to ∞).
     :func:`identify` uses it where the equation error cannot fix the gain split (its
     profile was needed), from several starts (:func:`refine_along_split`): on
     xaxis_high_noise it moves the MKF from 1.94× to 1.10× the true model's and D1 from
@@ -1213,6 +1216,10 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     nt = theta.shape[0]
     x = np.concatenate([theta, np.log(np.maximum([noise.q1, noise.q2, noise.r], 1e-300))])
     x[nt:] = np.maximum(x[nt:], math.log(max(noise.r, 1e-300)) - 20.0)
+    # the noise logs stay within the range estimate_noise searches about the largest level
+    top = math.log(max(noise.q1, noise.q2, noise.r, 1e-300))
+    lo, hi = top - 35.0, top + 12.0
+    x[nt:] = np.clip(x[nt:], lo, hi)
     evals = 0
 
     def run(x: np.ndarray) -> Innovations | None:
@@ -1221,12 +1228,15 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
         q = _unpack(x[:nt], n1, n2)
         if not (np.all(np.isfinite(x)) and _stable(q.a1) and _stable(q.a2)):
             return None
-        q1, q2, r = np.exp(x[nt:])
+        with np.errstate(over='ignore'):
+            q1, q2, r = np.exp(x[nt:])
+        if not (math.isfinite(q1) and math.isfinite(q2) and math.isfinite(r) and r > 0.0):
+            return None                  # a step that ran the noise levels out of range
         try:
             model = q.to_model(Q=np.diag([q1] * n1 + [q2] * n2), R=float(r))
-        except ModelError:
+            nu, S = _innovations(model, u, y, 'imm')
+        except (ModelError, ConfigError):
             return None
-        nu, S = _innovations(model, u, y, 'imm')
         nu, S = nu[WARMUP:], S[WARMUP:]
         return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
 
@@ -1240,8 +1250,13 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
         h[nt:] = 1e-3
         return h
 
+    def trial(x: np.ndarray, step: np.ndarray) -> np.ndarray:
+        xt = x + step
+        xt[nt:] = np.clip(xt[nt:], lo, hi)
+        return xt
+
     x, best = _fisher_scoring(run, x, cur, h=steps, max_iter=max_iter, tol=1e-2, tries=10,
-                              grow=6.0, lam_min=1e-7)
+                              grow=6.0, lam_min=1e-7, trial=trial)
     q1, q2, r = (float(v) for v in np.exp(x[nt:]))
     return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
 

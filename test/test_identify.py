@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import re
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -476,6 +477,28 @@ def test_the_refinement_along_the_split_keeps_the_most_likely_end_whatever_the_t
     assert one.ends == three.ends and one.factor == three.factor
     assert np.array_equal(ident_mod._pack(one.params), ident_mod._pack(three.params))
     assert one.noise.nll == min(v for _, _, v in one.ends) <= noise.nll
+
+
+def test_the_likelihood_climb_keeps_the_noise_levels_in_range(identified: Any) -> None:
+    """paper_sim: from identify's model (the imm's noise fitted), refine_likelihood's climb
+    used to walk the noise logs without bound. Here q1 underflowed to 0 and r to 1.6e-320;
+    from the same model rebuilt from the rows of scripts/identify_bounds, a step overflowed
+    (Q = ∞ into the imm) and raised a ConfigError out of the climb. The logs now stay
+    within the range estimate_noise searches (35 below and 12 above the largest level), a
+    step outside the filter's domain is refused like a diverging one, and the climb ends
+    finite and more likely than its start (−ln L −2643.6 against −2600.9)."""
+    c = identified('paper_sim')
+    n = c.n_train
+    u, y = c.u[:n], c.y[:n]
+    p0 = SandwichParams.from_model(c.model)
+    scale = float(np.var(ident_mod.equation_error(p0, u, y)[ident_mod.WARMUP:]))
+    mk = ident_mod.estimate_noise(p0, u, y, scale=scale)
+    start = ident_mod.estimate_noise(p0, u, y, scale=scale, kind='imm', start=mk)
+    p, noise = ident_mod.refine_likelihood(p0, start, u, y)
+    assert np.all(np.isfinite(ident_mod._pack(p)))
+    levels = (noise.q1, noise.q2, noise.r)
+    assert all(math.isfinite(v) for v in levels) and min(levels) >= max(levels) * 1e-21, noise
+    assert noise.nll < start.nll - 10.0, (noise.nll, start.nll)
 
 
 def test_refine_projected_holds_l1_s_dc_gain_where_asked() -> None:
