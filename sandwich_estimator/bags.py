@@ -2544,7 +2544,8 @@ class _BulkMcap:
         the chunk stays open for the next call's records, else it is finished."""
         whole = data if (not more and not self._open_size
                          and isinstance(data, bytes)) else None
-        pieces = [data] if isinstance(data, (bytes, bytearray, memoryview)) else list(data)
+        pieces: list[Any] = ([data] if isinstance(data, (bytes, bytearray, memoryview))
+                             else list(data))
         size = sum(memoryview(p).nbytes for p in pieces)
         base = self._open_size
         for cid in sorted(index):

@@ -39,12 +39,26 @@ class Simulation:
         return np.concatenate([[0.0], self.v[:-1]])
 
 
+def _dot(a: np.ndarray, x: np.ndarray) -> Any:
+    """a @ x for a vector x, summed in index order without fused multiply-adds: the
+    same bits on any CPU (elementwise products, then numpy's sequential sum of fewer
+    than eight terms per row, pairwise beyond)."""
+    p = a * x
+    return p.sum(axis=-1) if a.ndim == 2 else float(p.sum())
+
+
 class Plant:
     """The sandwich plant, stepped one sample at a time (what the simulator node does).
 
     ``Q`` (scalar, diagonal or matrix) and ``R`` default to the model's noise; ``seed``
     fixes the noise.  Noise is drawn as w_k = L z (L Lᵀ = Q, z standard normal, n values)
     then r_k = √R z' (one value), in that order, every sample.
+
+    The products with A, C and L are summed term by term in index order (:func:`_dot`),
+    not by BLAS, whose kernel (chosen at run time for the CPU) may fuse or reorder them:
+    with ``A @ x`` the paper_sim record differed in the last bit between an Intel and an
+    AMD machine, and on this AMD machine between OpenBLAS's Haswell and Sandybridge
+    kernels. So a seed gives the same record on any machine.
     """
 
     def __init__(self, model: SandwichModel, *, Q: Any = None, R: float | None = None,
@@ -76,16 +90,16 @@ class Plant:
         m = self.model
         bl = m.backlash
         x = self.x
-        o = float(m.C1 @ x[:m.n1])                                   # o = C1 x1
+        o = _dot(m.C1, x[:m.n1])                                    # o = C1 x1
         o_prev = o if self.o_prev is None else self.o_prev
         zone, v = backlash_step(o, o_prev, self.v_prev, bl.m1, bl.m2, bl.D1, bl.D2)
         if self.noise:
-            w = self._L @ self.rng.standard_normal(m.n)               # w ~ N(0, Q)
+            w = _dot(self._L, self.rng.standard_normal(m.n))          # w ~ N(0, Q)
             r = self._sqrtR * float(self.rng.standard_normal())       # r ~ N(0, R)
         else:
             w, r = np.zeros(m.n), 0.0
-        y = float(m.C @ x) + r                                        # y = C x + r
-        x_next = m.A[zone] @ x + m.B * u + m.eta(zone, self.v_prev) + w  # eq. (12)
+        y = _dot(m.C, x) + r                                          # y = C x + r
+        x_next = _dot(m.A[zone], x) + m.B * u + m.eta(zone, self.v_prev) + w  # eq. (12)
         self.x = x_next
         self.o_prev = o
         self.v_prev = v
