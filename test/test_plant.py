@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import platform
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +115,41 @@ def test_same_seed_same_sequence_other_seed_differs() -> None:
     np.testing.assert_array_equal(a.u, u)
     np.testing.assert_array_equal(a.v_prev, np.r_[0.0, a.v[:-1]])
     assert a.truth[0] is a.zone and a.truth[1] is a.v
+
+
+_RECORD_DIGEST = """
+import hashlib
+from sandwich_estimator.model import excitation_input, load_model
+from sandwich_estimator.plant import simulate
+h = hashlib.sha256()
+for name in ('paper_sim', 'motor1_load3', 'motor3_load2'):
+    m = load_model(name)
+    s = simulate(m, excitation_input(m.excitation, 600), seed=3)
+    h.update(s.y.tobytes() + s.x.tobytes())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ('x86_64', 'amd64'),
+                    reason='OPENBLAS_CORETYPE names x86-64 kernels')
+def test_a_seed_gives_the_same_record_whatever_blas_kernel_runs() -> None:
+    """numpy's OpenBLAS picks its kernels for the CPU at run time, and they round matrix
+    products differently in the last bit: with ``A @ x`` the paper_sim record came out
+    differently under the Haswell and the Prescott kernel (and on an Intel machine), so
+    ``make-bags`` did not reproduce the shipped bag everywhere. The plant sums term by
+    term; the records are the same bits under the default kernel and Prescott's (SSE3,
+    which any x86-64 CPU runs)."""
+    import subprocess
+    import sys
+    digests = set()
+    for core in (None, 'Prescott'):
+        env = {k: v for k, v in os.environ.items() if k != 'OPENBLAS_CORETYPE'}
+        if core:
+            env['OPENBLAS_CORETYPE'] = core
+        out = subprocess.run([sys.executable, '-c', _RECORD_DIGEST], env=env, capture_output=True,
+                             text=True, check=True, timeout=120)
+        digests.add(out.stdout.strip())
+    assert len(digests) == 1, digests
 
 
 def process_noise(model: SandwichModel, sim) -> tuple[np.ndarray, np.ndarray]:
