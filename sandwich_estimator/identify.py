@@ -1261,6 +1261,21 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
     return _unpack(x[:nt], n1, n2), NoiseEstimate(q1, q2, r, best, evals)
 
 
+def band_text(gains: Sequence[tuple[float, float]], near: Sequence[float]) -> str:
+    """The gains of a profile's band as the weak-split warning gives them: 'lo … hi' from
+    the profile's points in the band, or, where only one of them is (the band narrower
+    than the grid's step), 'between' its neighbours on the grid."""
+    if len(near) > 1:
+        return f'{min(near):.3g} … {max(near):.3g}'
+    g = near[0]
+    held = sorted(x for x, _ in gains)
+    below = [x for x in held if x < g]
+    above = [x for x in held if x > g]
+    lo = below[-1] if below else g
+    hi = above[0] if above else g
+    return f'between {lo:.3g} and {hi:.3g} (of the gains held, only {g:.3g} lies in it)'
+
+
 def _cpus() -> int:
     """The CPUs this process may run on."""
     try:
@@ -1718,7 +1733,7 @@ def identify(u: np.ndarray, y: np.ndarray, n1: int, n2: int, *, sample_time: flo
             f"weak gain split: the search first ran away along it (L2's numerator to "
             f'{split0:.3g}, ô ≈ 0); held at {len(profile.gains)} values of L1\'s DC gain, the '
             f'equation error is lowest near {lowest:.3g} {kept}, but within its 95 % '
-            f'likelihood-ratio band for gains {min(near):.3g} … {max(near):.3g}: ô, D1, D2 and '
+            f'likelihood-ratio band for gains {band_text(profile.gains, near)}: ô, D1, D2 and '
             f"the MKF's x22 = ŷ[k+1] − v[k] are that uncertain (record with less noise or "
             f'more excitation)')
     if split > DEGENERATE_SPLIT:

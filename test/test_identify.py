@@ -358,6 +358,19 @@ def test_a_weak_gain_split_is_warned_of_with_its_band(identified: Any, name: str
         assert not c.warnings
 
 
+def test_the_band_of_the_weak_split_warning_is_given_between_grid_points_where_one_lies_in_it(
+        ) -> None:
+    """Where only one point of the profile's half-octave grid lies within the band (the
+    band narrower than the step; xaxis_high_noise seed 1 said "0.591 … 0.591"), the
+    warning gives the grid's neighbours around it instead."""
+    grid = [(0.418, 2.0), (0.591, 1.0), (0.836, 2.5), (1.18, 3.0)]
+    assert ident_mod.band_text(grid, [0.591]) == (
+        'between 0.418 and 0.836 (of the gains held, only 0.591 lies in it)')
+    assert ident_mod.band_text(grid, [0.418]) == (
+        'between 0.418 and 0.591 (of the gains held, only 0.418 lies in it)')
+    assert ident_mod.band_text(grid, [0.591, 0.836]) == '0.591 … 0.836'
+
+
 def test_a_degenerate_gain_split_is_warned_of_where_the_profile_cannot_help(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Without the profile (here made to fail) xaxis_high_noise's model is the search's
