@@ -57,8 +57,9 @@ class Plant:
     The products with A, C and L are summed term by term in index order (:func:`_dot`),
     not by BLAS, whose kernel (chosen at run time for the CPU) may fuse or reorder them:
     with ``A @ x`` the paper_sim record differed in the last bit between an Intel and an
-    AMD machine, and on this AMD machine between OpenBLAS's Haswell and Sandybridge
-    kernels. So a seed gives the same record on any machine.
+    AMD machine, and on the AMD one between OpenBLAS's Haswell and Sandybridge kernels.
+    So a seed gives the same record on any machine, where Q is diagonal (every built-in
+    model's: L is then exact); a full Q's L comes from LAPACK's eigendecomposition.
     """
 
     def __init__(self, model: SandwichModel, *, Q: Any = None, R: float | None = None,
