@@ -47,6 +47,12 @@ def _dot(a: np.ndarray, x: np.ndarray) -> Any:
     return p.sum(axis=-1) if a.ndim == 2 else float(p.sum())
 
 
+def _one_hot(c: np.ndarray) -> int | None:
+    """The index of the single 1 of c, if c is all zeros but that (else None)."""
+    ones = np.flatnonzero(c == 1.0)
+    return int(ones[0]) if ones.size == 1 and np.count_nonzero(c) == 1 else None
+
+
 class Plant:
     """The sandwich plant, stepped one sample at a time (what the simulator node does).
 
@@ -73,6 +79,12 @@ class Plant:
         # L with L Lᵀ = Q, robust to a singular (semi-definite) Q
         evals, evecs = np.linalg.eigh(self.Q)
         self._L = evecs * np.sqrt(np.clip(evals, 0.0, None))
+        # a diagonal L (a diagonal Q) and one-hot C1, C (the eq. 22–24 form) need no sum:
+        # the same values as _dot's, faster
+        diag = np.diag(self._L)
+        self._L_diag = diag.copy() if np.array_equal(self._L, np.diag(diag)) else None
+        self._c1_at = _one_hot(model.C1)
+        self._c_at = _one_hot(model.C)
         self._sqrtR = math.sqrt(self.R)
         self.noise = noise
         self.seed = seed
@@ -91,15 +103,16 @@ class Plant:
         m = self.model
         bl = m.backlash
         x = self.x
-        o = _dot(m.C1, x[:m.n1])                                    # o = C1 x1
+        o = float(x[self._c1_at]) if self._c1_at is not None else _dot(m.C1, x[:m.n1])  # C1 x1
         o_prev = o if self.o_prev is None else self.o_prev
         zone, v = backlash_step(o, o_prev, self.v_prev, bl.m1, bl.m2, bl.D1, bl.D2)
         if self.noise:
-            w = _dot(self._L, self.rng.standard_normal(m.n))          # w ~ N(0, Q)
+            z = self.rng.standard_normal(m.n)
+            w = self._L_diag * z if self._L_diag is not None else _dot(self._L, z)  # N(0, Q)
             r = self._sqrtR * float(self.rng.standard_normal())       # r ~ N(0, R)
         else:
             w, r = np.zeros(m.n), 0.0
-        y = _dot(m.C, x) + r                                          # y = C x + r
+        y = (float(x[self._c_at]) if self._c_at is not None else _dot(m.C, x)) + r  # C x + r
         x_next = _dot(m.A[zone], x) + m.B * u + m.eta(zone, self.v_prev) + w  # eq. (12)
         self.x = x_next
         self.o_prev = o
