@@ -1228,15 +1228,12 @@ def refine_likelihood(p: SandwichParams, noise: NoiseEstimate, u: np.ndarray, y:
         q = _unpack(x[:nt], n1, n2)
         if not (np.all(np.isfinite(x)) and _stable(q.a1) and _stable(q.a2)):
             return None
-        with np.errstate(over='ignore'):
-            q1, q2, r = np.exp(x[nt:])
-        if not (math.isfinite(q1) and math.isfinite(q2) and math.isfinite(r) and r > 0.0):
-            return None                  # a step that ran the noise levels out of range
+        q1, q2, r = np.exp(x[nt:])       # finite and > 0: the logs are clipped (trial)
         try:
             model = q.to_model(Q=np.diag([q1] * n1 + [q2] * n2), R=float(r))
-            nu, S = _innovations(model, u, y, 'imm')
-        except (ModelError, ConfigError):
+        except ModelError:
             return None
+        nu, S = _innovations(model, u, y, 'imm')
         nu, S = nu[WARMUP:], S[WARMUP:]
         return (nu, S) if np.all(np.isfinite(nu)) and np.all(S > 0) else None
 

@@ -507,9 +507,8 @@ def test_the_likelihood_climb_keeps_the_noise_levels_in_range(identified: Any) -
     (on the bag as made before 2026-12-22, a last bit apart, to 1.6e-320 and 0), and from
     the same model rebuilt from the rows of scripts/identify_bounds a step overflowed
     (Q = ∞ into the imm) and raised a ConfigError out of the climb. The logs now stay
-    within the range estimate_noise searches (35 below and 12 above the largest level), a
-    step outside the filter's domain is refused like a diverging one, and the climb ends
-    finite, no less likely than its start."""
+    within the range estimate_noise searches (35 below and 12 above the largest level), and
+    the climb ends finite, no less likely than its start."""
     c = identified('paper_sim')
     n = c.n_train
     u, y = c.u[:n], c.y[:n]

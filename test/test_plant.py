@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 import os
 import platform
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -139,8 +141,6 @@ def test_a_seed_gives_the_same_record_whatever_blas_kernel_runs() -> None:
     ``make-bags`` did not reproduce the shipped bag everywhere. The plant sums term by
     term; the records are the same bits under the default kernel and Prescott's (SSE3,
     which any x86-64 CPU runs)."""
-    import subprocess
-    import sys
     digests = set()
     for core in (None, 'Prescott'):
         env = {k: v for k, v in os.environ.items() if k != 'OPENBLAS_CORETYPE'}
