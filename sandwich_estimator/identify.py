@@ -1564,29 +1564,47 @@ class Identification:
         scores = self.extra.get('split_scores')
         if not scores:
             return []
-        kept = int(self.extra.get('split_kept', 0))
         minima = int(self.extra.get('split_minima', len(scores)))
-        kinds = tuple(self.extra.get('split_kinds', ())) or ('equation',) * len(scores)
+        return [split_text(scores, int(self.extra.get('split_kept', 0)), minima,
+                           tuple(self.extra.get('split_kinds', ())) or ('equation',) * len(scores))]
 
-        def name(i: int) -> str:
-            g = f'{scores[i][0]:.3g}'
-            return g if i < minima else f'the {kinds[i]} fit ({g})'
 
-        gains = ', '.join(f'{g:.3g}' for g, _, _ in sorted(scores[:minima]))
-        also = ''.join(f', and {name(i)}' for i in range(minima, len(scores)))
-        others = [(v, i) for i, (_, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
-        lead = ''
-        if others:
-            v, i = min(others)
-            d = v - scores[kept][2]
-            lead = (f', by {d:.1f} nats over the next' if d >= 0 else
-                    f' ({name(i)} is {-d:.1f} nats ahead, within the {SPLIT_MARGIN:g} a switch needs)')
-        lowest = min(range(minima), key=lambda i: scores[i][1])
-        line = (f'gain split: {minima} minim{"a" if minima > 1 else "um"} of the '
-                f"criterion along it (L1's DC gain {gains}){also}; the imm's innovation "
-                f'likelihood keeps {name(kept)}{lead} (the criterion\'s lowest: '
-                f'{scores[lowest][0]:.3g})')
-        return [line]
+def split_text(scores: Sequence[tuple[float, float, float]], kept: int, minima: int,
+               kinds: Sequence[str]) -> str:
+    """The ``gain split:`` line of :func:`select_split`'s choice: ``scores`` (L1 gain,
+    criterion's cost, ``imm`` −ln L) of the search's minimum (first), the other minima
+    along the split (up to ``minima``) and the other criterion's fit; ``kept`` the index
+    kept; ``kinds`` each one's criterion."""
+    def name(i: int) -> str:
+        g = f'{scores[i][0]:.3g}'
+        return g if i < minima else f'the {kinds[i]} fit ({g})'
+
+    gains = ', '.join(f'{g:.3g}' for g, _, _ in sorted(scores[:minima]))
+    also = ''.join(f', and {name(i)}' for i in range(minima, len(scores)))
+    lowest = min(range(minima), key=lambda i: scores[i][1])
+    where = f'; the lowest {name(lowest)}' if minima > 1 else ''
+    own = scores[0][2]
+    others = [(v, i) for i, (_, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
+    if not math.isfinite(own):               # select_split then keeps it whatever the others
+        choice = (f"keeps the search's minimum, {name(0)}: its noise fit for the imm "
+                  'failed, so no other may replace it')
+        others = []
+    elif kept == 0:
+        choice = f"keeps the search's minimum, {name(0)}"
+    else:
+        choice = (f'switches to {name(kept)}, {own - scores[kept][2]:.1f} nats more likely '
+                  f"than the search's minimum ({name(0)})")
+    if others:
+        v, i = min(others)
+        d = v - scores[kept][2]
+        if d < 0:                            # kept == 0: ahead, but within the margin
+            choice += (f': {name(i)} is {-d:.1f} nats more likely, short of the '
+                       f'{SPLIT_MARGIN:g} a switch needs')
+        elif not (kept and i == 0):          # (the search's own: said above)
+            choice += f', {d:.1f} nats ahead of the next ({name(i)})'
+    return (f'gain split: {minima} minim{"a" if minima > 1 else "um"} of the '
+            f"criterion along it (L1's DC gain {gains}{where}){also}; the imm's innovation "
+            f'likelihood {choice}')
 
 
 def _fmt_root(z: complex) -> str:

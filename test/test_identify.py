@@ -371,6 +371,44 @@ def test_the_band_of_the_weak_split_warning_is_given_between_grid_points_where_o
     assert ident_mod.band_text(grid, [0.591, 0.836]) == '0.591 … 0.836'
 
 
+def test_the_gain_split_line_says_what_was_kept_against_what_and_by_how_many_nats() -> None:
+    """The README rig run (2026-12-22) read "keeps 0.000848 (the armax fit (0.000577) is 0.6
+    nats ahead, within the 5 a switch needs) (the criterion's lowest: 0.000345)": which one
+    was kept, against which, and why the one ahead was not taken, is now said in that order."""
+    kinds = ('equation', 'equation', 'armax')
+    # kept the search's own; another ahead, within the margin
+    line = ident_mod.split_text([(0.000848, 1.0, -100.0), (0.000345, 0.9, -90.0),
+                                 (0.000577, 1.1, -100.6)], 0, 2, kinds)
+    assert line == ("gain split: 2 minima of the criterion along it (L1's DC gain 0.000345, "
+                    "0.000848; the lowest 0.000345), and the armax fit (0.000577); the imm's "
+                    "innovation likelihood keeps the search's minimum, 0.000848: the armax "
+                    'fit (0.000577) is 0.6 nats more likely, short of the 5 a switch needs')
+    # kept the search's own, the most likely
+    line = ident_mod.split_text([(0.000849, 1.0, -100.3), (0.000345, 0.9, -90.0),
+                                 (0.000577, 1.1, -100.0)], 0, 2, kinds)
+    assert line.endswith("keeps the search's minimum, 0.000849, 0.3 nats ahead of the next "
+                         '(the armax fit (0.000577))')
+    # switched: by how much over the search's own, and over the next if another
+    line = ident_mod.split_text([(0.512, 1.0, -100.0), (0.793, 1.001, -127.5),
+                                 (0.6, 1.2, -120.0)], 1, 2, kinds)
+    assert line.endswith("switches to 0.793, 27.5 nats more likely than the search's minimum "
+                         '(0.512), 7.5 nats ahead of the next (the armax fit (0.6))')
+    line = ident_mod.split_text([(0.512, 1.0, -100.0), (0.793, 1.001, -127.5)], 1, 2, kinds[:2])
+    assert line.endswith("switches to 0.793, 27.5 nats more likely than the search's minimum "
+                         '(0.512)')
+    # the search's own unscored: kept, and the others are not ranked against it
+    line = ident_mod.split_text([(0.512, 1.0, math.inf), (0.793, 1.001, -127.5)], 0, 2, kinds[:2])
+    assert line.endswith("keeps the search's minimum, 0.512: its noise fit for the imm failed, "
+                         'so no other may replace it')
+    assert 'nats' not in line and 'inf' not in line
+    # a single minimum: no "lowest"
+    line = ident_mod.split_text([(0.512, 1.0, -100.0), (0.6, 1.2, -123.0)], 1, 1,
+                                ('armax', 'equation'))
+    assert line == ("gain split: 1 minimum of the criterion along it (L1's DC gain 0.512), and "
+                    "the equation fit (0.6); the imm's innovation likelihood switches to the "
+                    "equation fit (0.6), 23.0 nats more likely than the search's minimum (0.512)")
+
+
 def test_a_degenerate_gain_split_is_warned_of_where_the_profile_cannot_help(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Without the profile (here made to fail) xaxis_high_noise's model is the search's
