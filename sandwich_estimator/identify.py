@@ -1584,11 +1584,12 @@ def split_text(scores: Sequence[tuple[float, float, float]], kept: int, minima: 
     lowest = min(range(minima), key=lambda i: scores[i][1])
     where = f'; the lowest {name(lowest)}' if minima > 1 else ''
     own = scores[0][2]
-    others = [(v, i) for i, (_, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
-    if not math.isfinite(own):               # select_split then keeps it whatever the others
+    # unscored, the search's own is kept whatever the others (select_split): none ranked
+    others = ([(v, i) for i, (_, _, v) in enumerate(scores) if i != kept and math.isfinite(v)]
+              if math.isfinite(own) else [])
+    if not math.isfinite(own):
         choice = (f"keeps the search's minimum, {name(0)}: its noise fit for the imm "
                   'failed, so no other may replace it')
-        others = []
     elif kept == 0:
         choice = f"keeps the search's minimum, {name(0)}"
     else:
