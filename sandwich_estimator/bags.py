@@ -3215,14 +3215,15 @@ def _usable_cpus() -> int:
 
 def _compiled_in_c(model: SandwichModel, filters: Collection[str]) -> bool:
     """Whether every filter runs its sequences in the C loop (:mod:`.cloop`, the switched
-    KFs up to :data:`fast.MAX_SCALAR_ORDER` states, where it can be built): ≈ 0.35 µs per
-    step at 4 states, so little that a pipeline process no longer pays for its hand-over
-    (measured on a 1 h bag: 0.68 s in one process against 0.74 s with the fork)."""
+    KFs up to :data:`fast.MAX_SCALAR_ORDER` states, where it can be built): ≈ 0.08 µs per
+    step at 4 states, so little that a pipeline process does not pay for its hand-over
+    (measured on a 1 h bag with the loop for any orders, 0.35 µs a step: 0.68 s in one
+    process against 0.74 s with the fork)."""
     from . import cloop
     from .filters import SwitchedKalmanFilter
 
     return (bool(filters) and all(f in SwitchedKalmanFilter.MODES for f in filters)
-            and model.n <= fast.MAX_SCALAR_ORDER and cloop.loop() is not None)
+            and model.n <= fast.MAX_SCALAR_ORDER and cloop.loop_for(model.n1, model.n2) is not None)
 
 
 def _parallel_default(samples: int, model: SandwichModel | None = None,

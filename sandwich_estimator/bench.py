@@ -155,24 +155,6 @@ def _sequence(model: Any, samples: int, seed: int = 1) -> Any:
             np.tile(sim.zone, reps)[:samples], np.tile(sim.v, reps)[:samples])
 
 
-def random_model(n1: int, n2: int, seed: int = 0) -> Any:
-    """A stable random sandwich model of the given orders (for the order sweep)."""
-    from .model import Backlash, SandwichModel
-
-    rng = np.random.default_rng(seed)
-
-    def stable(n: int) -> np.ndarray:
-        A = rng.normal(size=(n, n))
-        return A * 0.8 / max(1e-9, float(np.max(np.abs(np.linalg.eigvals(A)))))
-
-    n = n1 + n2
-    return SandwichModel(
-        name=f'random_{n1}x{n2}', sample_time=0.01, velocity_scale=1.0,
-        A11=stable(n1), B11=rng.normal(size=n1), C1=rng.normal(size=n1) / math.sqrt(n1),
-        backlash=Backlash(1.0, 0.9, 0.1, 0.12), A22=stable(n2), B22=rng.normal(size=n2),
-        C2=rng.normal(size=n2), Q=1e-4 * np.eye(n), R=1e-3, x0=np.zeros(n), P0=np.eye(n))
-
-
 # --------------------------------------------------------------------------- peers
 
 
@@ -515,20 +497,25 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
         got = call()
         extra['c_vs_reference_max_abs_x_diff'] = float(np.max(np.abs(got['x'][:n_ref] - ref.x)))
     # any subsystem orders: the numba loop on random models
+    from .model import random_model
+
     orders = [(1, 1), (3, 3), (4, 4), (6, 6)] if not quick else [(1, 1), (4, 4)]
-    if numba_ok:
-        for n1, n2 in orders:
-            m = random_model(n1, n2)
-            N_o = max(2000, int(N * 16 / (n1 + n2) ** 2))   # about the same time per call
-            seq = _sequence(m, N_o)
+    for n1, n2 in orders:
+        m = random_model(n1, n2)
+        N_o = max(2000, int(N * 16 / (n1 + n2) ** 2))   # about the same time per call
+        seq = _sequence(m, N_o)
+        if numba_ok:
             if n1 + n2 <= fast.MAX_UNROLLED_ORDER:
                 cands[f'mkf run, numba loop, orders {n1}+{n2}'] = per_step(
                     runner('mkf', 'numba', N_o, m, seq), N_o)
             cands[f'mkf run, numba generic loop, orders {n1}+{n2}'] = per_step(
                 runner('mkf', 'numba-generic', N_o, m, seq), N_o)
-            if not isinstance(c_fn, str):             # the C peer for the same orders
-                cands[f'mkf run, C loop -O3, orders {n1}+{n2}'] = per_step(
-                    _c_mkf(c_fn, m, seq[0], seq[1]), N_o)
+        if c_ok:                                      # the c backend: the loop for the orders
+            cands[f'mkf run, C loop (the c backend), orders {n1}+{n2}'] = per_step(
+                runner('mkf', 'c', N_o, m, seq), N_o)
+        if not isinstance(c_fn, str):                 # the C peer for the same orders
+            cands[f'mkf run, C loop -O3, orders {n1}+{n2}'] = per_step(
+                _c_mkf(c_fn, m, seq[0], seq[1]), N_o)
     # the estimators beyond the paper: mkf_aug's and pf's run is a loop over step, imm's
     # its C step in one call (cimm) where it builds; the imm's numpy step beside it
     from .filters import make_estimator
@@ -584,11 +571,20 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
     for n1, n2 in orders:
         un = by.get(f'mkf run, numba loop, orders {n1}+{n2}')
         ge = by.get(f'mkf run, numba generic loop, orders {n1}+{n2}')
+        cb = by.get(f'mkf run, C loop (the c backend), orders {n1}+{n2}')
         co = by.get(f'mkf run, C loop -O3, orders {n1}+{n2}')
         if un is not None and ge is not None and un.median and ge.median:
             ge.ratio = ge.median / un.median
-            ge.ratio_to = 'slower than the loop for these orders'
-        best = un if un is not None and un.median else ge
+            ge.ratio_to = 'slower than the numba loop for these orders'
+        if cb is not None and cb.median:
+            other = un if un is not None and un.median else ge
+            if other is not None and other.median:
+                label = other.name.split(', ')[1]
+                slower = cb.median >= other.median
+                cb.ratio = cb.median / other.median if slower else other.median / cb.median
+                cb.ratio_to = f'{"slower" if slower else "faster"} than the {label}'
+        fastest = [r for r in (un, cb) if r is not None and r.median]
+        best = min(fastest, key=lambda r: r.median or math.inf) if fastest else ge
         if co is not None and co.median and best is not None and best.median:
             label = best.name.split(', ')[1]
             slower = co.median >= best.median
@@ -1217,15 +1213,21 @@ def goals(rows: list[Row]) -> list[Goal]:
     out.append(Goal('whole-sequence MKF (numba)', '≤ 0.5 µs/step',
                     '-' if base is None else f'{base:.3f} µs/step',
                     None if base is None else base <= 0.5))
-    best: dict[str, float] = {}                 # per order: the loop for it, else the generic one
-    c_orders: dict[str, float] = {}             # per order: the C peer's time
+    # per order: the faster of the loops for it (numba's written out, the c backend's
+    # compiled for the orders), else numba's generic one; and the C peer's time
+    best: dict[str, float] = {}
+    generic: dict[str, float] = {}
+    c_orders: dict[str, float] = {}
     for row in rows:
         if row.section == 'sequence' and ', orders ' in row.name and row.median is not None:
             order = row.name.rsplit(' ', 1)[1]
-            if 'C loop' in row.name:
+            if 'C loop -O3' in row.name:
                 c_orders[order] = row.median
-            elif 'generic' not in row.name or order not in best:
-                best[order] = row.median
+            elif 'generic' in row.name:
+                generic[order] = row.median
+            else:
+                best[order] = min(best.get(order, math.inf), row.median)
+    best.update({o: v for o, v in generic.items() if o not in best})
     if best:
         out.append(Goal('whole-sequence MKF, other orders', '≤ 0.5 µs/step',
                         ', '.join(f'{o}: {v:.3f}' for o, v in best.items()),

@@ -8,9 +8,19 @@ without ``-ffast-math`` and with ``-ffp-contract=off`` (no fused multiply-adds),
 sum runs in ascending index order from 0.0 as in ``_kernel_loop``.  What it buys is start-up:
 the shared object is built once (≈ 0.3 s with ``cc -O2``), cached beside the generated numba
 kernels (``SANDWICH_CACHE_DIR``), and then loads in about a millisecond, where numba takes
-≈ 0.7 s to import and load its loop; per step it costs ≈ 0.35 µs at 4 states (the
-generated Python loop ≈ 2.5 µs).
+≈ 0.7 s to import and load its loop.
 
+Two sources, the same operations:
+
+* :data:`SOURCE` (:func:`loop`): any orders up to :data:`MAX_STATES` states, the sizes
+  read at run time; ≈ 0.18 µs a step at the X axis's 2+2 states, 1.5 µs at 6+6.
+* :data:`ORDER_SOURCE` (:func:`order_loop`): compiled per model orders (up to
+  :data:`MAX_ORDER_STATES` states; 0.3–0.8 s a build, once per orders on a machine), so
+  that the compiler knows every size and computes each row 4 entries at a time (with
+  ``-mavx2`` where the CPU has it): ≈ 0.08 µs a step at 2+2, 0.41 µs at 6+6.  It is what
+  the ``c`` backend runs (:func:`loop_for`), with :func:`loop` where it cannot be had.
+
+Every fresh build is checked against the Python loop, bit for bit, before it is used.
 Nothing here is required: without a C compiler (or with ``SANDWICH_NO_CC=1``) :func:`loop`
 is None and the callers take the numba or the pure-Python loop, with the same numbers.
 """
@@ -152,6 +162,173 @@ int run(int mode, int n, int n1, const double *A, const double *B, const double 
 }
 '''
 
+#: the largest state dimension the C loop built for fixed orders takes (its work arrays, a
+#: few times n² doubles, are on the stack); beyond it the loop above serves
+MAX_ORDER_STATES = 32
+
+#: how the loop for fixed orders is built: as :data:`FLAGS`, at -O3 (it unrolls the loops
+#: over the now constant sizes); :func:`order_flags` adds -mavx2 where the CPU has it
+ORDER_FLAGS = ('-O3', '-ffp-contract=off', '-fno-fast-math', '-shared', '-fPIC')
+
+ORDER_SOURCE = r"""
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+/* The loop of SOURCE for the orders FN = n1 + n2 and FN1 = n1, fixed when it is compiled
+   (defined before this text).  The same operations in the same order, element by element;
+   what differs is the layout: the matrices are kept as rows of NV vectors of 4 doubles
+   (padded with zeros, which never enter a real entry), so that the compiler, knowing every
+   size, computes 4 entries of a row at once (each still its own sum, in ascending order). */
+#define NV ((FN + 3) / 4)
+#define W (NV * 4)
+typedef double v4 __attribute__((vector_size(32)));
+#define bc(a) ((v4){(a), (a), (a), (a)})          /* a in every entry */
+#define L(V, i) ((V)[(i) / 4][(i) % 4])       /* entry i of a row of vectors */
+#define E(M, i, j) L((M)[i], j)
+
+/* G = A_z P (rows i >= n1 from column LO2 of A_z: n1 in zone 2, else 0), then
+   P- = G A_z^T + Q, upper part, row by row.  Of the terms l < n1 only the vectors below WA
+   are summed (those above hold only the exact zeros of A21 in zone 2), of the terms
+   l >= n1 only the vectors from n1/4 on (those below hold only the zeros of A12): a sum
+   of finite terms is the same without its exact zeros, as the generated scalar code,
+   which leaves out every zero of the model, has it. */
+#define PREDICT(LO2, WA) { \
+    for (int i = 0; i < n; ++i) { \
+        int lo = i >= n1 ? (LO2) : 0, hi = i < n1 ? n1 : n; \
+        v4 acc[NV]; \
+        for (int w = 0; w < NV; ++w) acc[w] = bc(0.0); \
+        for (int j = lo; j < hi; ++j) { \
+            v4 a = bc(Az[i * n + j]); \
+            for (int w = 0; w < NV; ++w) acc[w] += a * Pp[j][w]; \
+        } \
+        for (int w = 0; w < NV; ++w) G[i][w] = acc[w]; \
+    } \
+    for (int i = 0; i < n; ++i) { \
+        v4 acc[NV]; \
+        for (int w = 0; w < NV; ++w) acc[w] = bc(0.0); \
+        for (int l = 0; l < n1; ++l) { \
+            v4 gl = bc(L(G[i], l)); \
+            for (int w = 0; w < (WA); ++w) acc[w] += AT[z][l][w] * gl; \
+        } \
+        for (int l = n1; l < n; ++l) { \
+            v4 gl = bc(L(G[i], l)); \
+            for (int w = n1 / 4; w < NV; ++w) acc[w] += AT[z][l][w] * gl; \
+        } \
+        for (int j = i; j < n; ++j) { \
+            double e = L(acc, j) + Q[i * n + j]; \
+            E(Pp, i, j) = e; E(Pp, j, i) = e; \
+        } \
+    } }
+
+int run(int mode, int n_arg, int n1_arg, const double *A, const double *B, const double *C,
+        const double *C1, const double *B22, const double *eta1, const double *eta3,
+        const double *Q, double R, double m1, double m2, double D1, double D2,
+        double *x, double *P, double *opv, int64_t N, const double *U, const double *Y,
+        const int64_t *TZ, const double *TV, int keepP, double *ox, double *oP, int64_t *oz,
+        double *ov, double *onu, double *oS, unsigned char *oupd)
+{
+    enum { n = FN, n1 = FN1 };
+    if (n_arg != n || n1_arg != n1) return -2;
+    /* AT[z][l][j] = A_z[j][l] in row j's structural range, else 0 */
+    v4 Pp[n][NV], G[n][NV], T[n][NV], AT[4][n][NV], h[NV], K[NV], g[NV];
+    double xs[W], xn[W];
+    memset(Pp, 0, sizeof Pp); memset(T, 0, sizeof T); memset(AT, 0, sizeof AT);
+    memset(h, 0, sizeof h); memset(K, 0, sizeof K); memset(g, 0, sizeof g);
+    for (int i = 0; i < W; ++i) xs[i] = i < n ? x[i] : 0.0;
+    for (int i = 0; i < n; ++i) for (int j = 0; j < n; ++j) E(Pp, i, j) = P[i * n + j];
+    for (int z = 0; z < 4; ++z) {
+        int lo2 = z == 2 ? n1 : 0;
+        for (int j = 0; j < n; ++j) {
+            int lo = j >= n1 ? lo2 : 0, hi = j < n1 ? n1 : n;
+            for (int l = lo; l < hi; ++l) E(AT[z], l, j) = A[(z * n + j) * n + l];
+        }
+    }
+    double op = opv[0], vp = opv[1];
+    for (int64_t k = 0; k < N; ++k) {
+        double u = U[k], y = Y[k];
+        int have = (y - y == 0.0), doit = have;
+        if (mode == 1 && have) {                     /* the gate of eq. (14) on the prior */
+            double o = 0.0;
+            for (int c = 0; c < n1; ++c) o += C1[c] * xs[c];
+            double d = o - op;
+            if ((o > vp / m1 + D1 && d >= 0.0) || (o < vp / m2 - D2 && d < 0.0)) doit = 0;
+        }
+        for (int w = 0; w < NV; ++w) h[w] = bc(0.0); /* h = P C^T */
+        for (int j = n1; j < n; ++j) {
+            v4 c = bc(C[j]);
+            for (int w = 0; w < NV; ++w) h[w] += c * Pp[j][w];
+        }
+        double s = 0.0;
+        for (int i = n1; i < n; ++i) s += C[i] * L(h, i);
+        double S = s + R, cx = 0.0, nu;
+        for (int j = n1; j < n; ++j) cx += C[j] * xs[j];
+        if (doit) {
+            v4 Sv = bc(S);
+            for (int w = 0; w < NV; ++w) K[w] = h[w] / Sv;
+            nu = y - cx;
+            for (int i = 0; i < n; ++i) xs[i] = xs[i] + L(K, i) * nu;
+            for (int i = 0; i < n; ++i) {            /* T = P - K h^T */
+                v4 ki = bc(L(K, i));
+                for (int w = 0; w < NV; ++w) T[i][w] = Pp[i][w] - ki * h[w];
+            }
+            for (int w = 0; w < NV; ++w) g[w] = bc(0.0);
+            for (int j = n1; j < n; ++j) {           /* g = T C^T */
+                v4 c = bc(C[j]), hj = bc(L(h, j));
+                for (int w = 0; w < NV; ++w) g[w] += c * (Pp[j][w] - K[w] * hj);
+            }
+            for (int i = 0; i < n; ++i) {            /* Joseph form, whole rows */
+                v4 r = bc(R * L(K, i)), gi = bc(L(g, i));
+                for (int w = 0; w < NV; ++w) Pp[i][w] = T[i][w] - gi * K[w] + r * K[w];
+            }
+            for (int i = 0; i < n; ++i)              /* the upper triangle, mirrored */
+                for (int j = 0; j < i; ++j) E(Pp, i, j) = E(Pp, j, i);
+        } else {
+            nu = have ? y - cx : NAN;
+        }
+        for (int i = 0; i < n; ++i) ox[k * n + i] = xs[i];
+        if (keepP)
+            for (int i = 0; i < n; ++i) memcpy(oP + (k * n + i) * n, Pp[i], sizeof(double) * n);
+        onu[k] = nu; oS[k] = S; oupd[k] = (unsigned char)doit;
+        double o = 0.0, v, vpe = 0.0;
+        int64_t z;
+        for (int c = 0; c < n1; ++c) o += C1[c] * xs[c];
+        if (mode == 2) { z = 0; v = o; }
+        else if (mode == 3) {
+            z = TZ[k]; vpe = TV[k];
+            v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe);
+        } else {
+            double d = o - op;
+            vpe = vp;
+            if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); }
+            else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); }
+            else { z = 2; v = vp; }
+        }
+        oz[k] = z; ov[k] = v;
+        const double *Az = A + z * n * n;            /* x- = A_z x + b */
+        for (int i = 0; i < n; ++i) {
+            int lo = i >= n1 && z == 2 ? n1 : 0, hi = i < n1 ? n1 : n;
+            double t = 0.0, b;
+            for (int j = lo; j < hi; ++j) t += Az[i * n + j] * xs[j];
+            if (i < n1) b = B[i] * u;
+            else if (z == 1) b = eta1[i - n1];
+            else if (z == 3) b = eta3[i - n1];
+            else if (z == 2) b = B22[i - n1] * vpe;
+            else b = 0.0;
+            xn[i] = t + b;
+        }
+        if (z == 2) PREDICT(n1, (n1 + 3) / 4)        /* G = A_z P, P- = G A_z^T + Q */
+        else PREDICT(0, NV)
+        for (int i = 0; i < n; ++i) xs[i] = xn[i];
+        op = o; vp = v;
+    }
+    for (int i = 0; i < n; ++i) x[i] = xs[i];
+    for (int i = 0; i < n; ++i) for (int j = 0; j < n; ++j) P[i * n + j] = E(Pp, i, j);
+    opv[0] = op; opv[1] = vp;
+    return 0;
+}
+"""
+
+
 _STATE: dict[str, Any] = {}
 
 
@@ -168,7 +345,8 @@ def compiler() -> str | None:
     return shutil.which('cc') or shutil.which('gcc') or shutil.which('clang')
 
 
-def _library(cc: str, source: str = SOURCE, stem: str = 'sandwich_cloop') -> Path:
+def _library(cc: str, source: str = SOURCE, stem: str = 'sandwich_cloop',
+             flags: tuple[str, ...] = FLAGS) -> Path:
     """Where the shared object for this source, these flags and this compiler is kept."""
     from .fast import _cache_dir
 
@@ -178,7 +356,7 @@ def _library(cc: str, source: str = SOURCE, stem: str = 'sandwich_cloop') -> Pat
     except OSError:
         stamp = real
     machine = os.uname().machine if hasattr(os, 'uname') else sys.platform
-    key = hashlib.sha256('\0'.join((source, *FLAGS, stamp, machine)).encode())
+    key = hashlib.sha256('\0'.join((source, *flags, stamp, machine)).encode())
     return _cache_dir() / f'{stem}_{key.hexdigest()[:16]}.so'
 
 
@@ -209,10 +387,17 @@ def why_not() -> str | None:
     return reason
 
 
-def loaded() -> bool:
-    """Whether :func:`loop` has loaded the C loop in this process (then a call costs no
-    more than the loop itself, however short the sequence)."""
-    return _STATE.get('loop') is not None
+def loaded(n1: int | None = None, n2: int | None = None) -> bool:
+    """Whether a C loop for these orders (:func:`loop_for`; without orders, any C loop) is
+    loaded in this process: then a call costs no more than the loop itself, however short
+    the sequence."""
+    if n1 is None or n2 is None:
+        return _STATE.get('loop') is not None or any(
+            st.get('loop') is not None for st in _ORDER_STATE.values())
+    st = _ORDER_STATE.get((n1, n2))
+    if st is None or 'loop' not in st:                # not tried yet: it may need a build
+        return n1 + n2 > MAX_ORDER_STATES and _STATE.get('loop') is not None
+    return st['loop'] is not None or _STATE.get('loop') is not None
 
 
 def loop() -> Callable[..., tuple[float, float]] | None:
@@ -228,7 +413,8 @@ _BUILD_LOCK = threading.Lock()
 
 
 def built(state: dict[str, Any], what: str, source: str, stem: str,
-          load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str) -> Any:
+          load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str,
+          flags: tuple[str, ...] = FLAGS) -> Any:
     """What ``load_fn`` makes of the shared object of ``source``, or None; built on the first
     call on this machine and cached (``stem`` names the file), loaded once per process into
     ``state['loop']``, with ``state['reason']`` saying why not.  A fresh build must pass
@@ -243,11 +429,12 @@ def built(state: dict[str, Any], what: str, source: str, stem: str,
     if loop_ is not None:
         return loop_
     with _BUILD_LOCK:
-        return _built(state, what, source, stem, load_fn, check, promise)
+        return _built(state, what, source, stem, load_fn, check, promise, flags)
 
 
 def _built(state: dict[str, Any], what: str, source: str, stem: str,
-           load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str) -> Any:
+           load_fn: Callable[[Path], Any], check: Callable[[Any], str], promise: str,
+           flags: tuple[str, ...]) -> Any:
     """:func:`built`'s work, under its lock (``SANDWICH_NO_CC`` already checked there)."""
     if 'loop' not in state:
         state['loop'] = None
@@ -256,18 +443,18 @@ def _built(state: dict[str, Any], what: str, source: str, stem: str,
             state['reason'] = 'no C compiler (cc, gcc or clang) on PATH'
             return None
         try:
-            lib = _library(cc, source, stem)
+            lib = _library(cc, source, stem, flags)
             rejected = lib.with_suffix('.rejected')
             if rejected.is_file():
                 state['reason'] = f'{what} built by {cc} was not {promise} ({rejected})'
                 return None
             fresh = not lib.is_file()
             if fresh:
-                build(cc, lib, source=source)
+                build(cc, lib, flags, source)
             try:
                 fn = load_fn(lib)
             except OSError:                           # damaged in the cache: once more
-                build(cc, lib, source=source)
+                build(cc, lib, flags, source)
                 fn, fresh = load_fn(lib), True
         except (OSError, subprocess.SubprocessError) as err:
             state['reason'] = f'{what} could not be built or loaded: {err}'
@@ -281,17 +468,18 @@ def _built(state: dict[str, Any], what: str, source: str, stem: str,
     return state['loop']
 
 
-def _self_check(fn: Callable[..., tuple[float, float]]) -> str:
+def _self_check(fn: Callable[..., tuple[float, float]], model: Any = None) -> str:
     """'' if ``fn`` gives the pure-Python loop's numbers bit for bit on a short switched
-    run of the X axis model (every zone, a missing measurement, each mode), else what differs: a
-    compiler that fuses or reorders operations is caught here, not in the results."""
+    run of ``model`` (default the X axis model; every zone, a missing measurement, each
+    mode), else what differs: a compiler that fuses or reorders operations is caught here,
+    not in the results."""
     from .fast import MODE_CODES, KernelSpec, _kernel_loop
     from .model import load_model
 
-    model = load_model('xaxis')
+    model = model or load_model('xaxis')
     sp = KernelSpec.of(model, model.Q + 1e-6, 1e-3)      # a Q with off-diagonal terms
     n = sp.n
-    N = 60
+    N = 60 if n <= 12 else 12                            # the Python loop's time grows as n³
     k = np.arange(N)
     U = np.sign(np.sin(k * 0.3)) * 2.0
     Y = np.sin(k * 0.2) * 0.3
@@ -314,6 +502,81 @@ def _self_check(fn: Callable[..., tuple[float, float]]) -> str:
         if not same:
             return f'mode {mode} differs from the Python loop'
     return ''
+
+
+# --------------------------------------------------------------------------- fixed orders
+
+
+#: per (n1, n2): :func:`built`'s state for the loop compiled for those orders
+_ORDER_STATE: dict[tuple[int, int], dict[str, Any]] = {}
+
+#: what was read of this CPU (once per process)
+_CPU: dict[str, bool] = {}
+
+
+def cpu_has_avx2(cpuinfo: str | None = None) -> bool:
+    """Whether this CPU has AVX2, by the flags in ``/proc/cpuinfo`` (else False: no
+    ``-mavx2`` where it cannot be told, so a cached build never holds instructions the CPU
+    lacks; the flag is part of the cache key)."""
+    if cpuinfo is None:
+        if 'avx2' not in _CPU:
+            try:
+                _CPU['avx2'] = cpu_has_avx2(Path('/proc/cpuinfo').read_text(errors='replace'))
+            except OSError:
+                _CPU['avx2'] = False
+        return _CPU['avx2']
+    for line in cpuinfo.splitlines():
+        if line.startswith('flags'):
+            return 'avx2' in line.split(':', 1)[-1].split()
+    return False
+
+
+def order_flags(cpuinfo: str | None = None) -> tuple[str, ...]:
+    """:data:`ORDER_FLAGS`, with ``-mavx2`` on an x86-64 CPU that has it (4 doubles per
+    instruction instead of 2; no FMA, so the same numbers)."""
+    machine = os.uname().machine if hasattr(os, 'uname') else ''
+    wide = machine in ('x86_64', 'AMD64') and cpu_has_avx2(cpuinfo)
+    return (*ORDER_FLAGS[:1], '-mavx2', *ORDER_FLAGS[1:]) if wide else ORDER_FLAGS
+
+
+def order_loop(n1: int, n2: int) -> Callable[..., tuple[float, float]] | None:
+    """The C loop compiled for the orders ``n1``, ``n2`` (:data:`ORDER_SOURCE`), with
+    :func:`loop`'s signature for models of those orders; None beyond
+    :data:`MAX_ORDER_STATES` states or where it cannot be built (:func:`why_not_order`).
+    Built on the first call on this machine for these orders (0.3–0.8 s), then cached; a
+    fresh build must give the Python loop's numbers bit for bit on a random model of these
+    orders."""
+    state = _ORDER_STATE.setdefault((n1, n2), {})
+    fn: Callable[..., tuple[float, float]] | None = state.get('loop')
+    if fn is not None and not disabled():             # loaded: what every call after the first takes
+        return fn
+    if not (1 <= n1 and 1 <= n2 and n1 + n2 <= MAX_ORDER_STATES):
+        state['reason'] = f'{n1}+{n2} states: the loop for fixed orders takes 2 to {MAX_ORDER_STATES}'
+        return None
+
+    def check(fn: Callable[..., tuple[float, float]]) -> str:
+        from .model import random_model
+        return _self_check(fn, random_model(n1, n2, seed=n1 * 100 + n2))
+
+    source = f'#define FN {n1 + n2}\n#define FN1 {n1}\n{ORDER_SOURCE}'
+    fn = built(
+        state, f'the C loop for orders {n1}+{n2}', source, f'sandwich_cloop_{n1}_{n2}', load,
+        check, 'bit-identical', order_flags())
+    return fn
+
+
+def why_not_order(n1: int, n2: int) -> str | None:
+    """Why :func:`order_loop` is None for these orders, else None."""
+    if order_loop(n1, n2) is not None:
+        return None
+    reason: str | None = _ORDER_STATE[(n1, n2)].get('reason')
+    return reason
+
+
+def loop_for(n1: int, n2: int) -> Callable[..., tuple[float, float]] | None:
+    """What the ``c`` backend runs for a model of these orders: :func:`order_loop`, else
+    :func:`loop` (any orders up to :data:`MAX_STATES`); None if neither can be had."""
+    return order_loop(n1, n2) or (loop() if n1 + n2 <= MAX_STATES else None)
 
 
 def load(lib: Path) -> Callable[..., tuple[float, float]]:
@@ -361,6 +624,9 @@ def load(lib: Path) -> Callable[..., tuple[float, float]]:
                    ptr(TZ, np.int64), ptr(TV, f8), 1 if keep else 0, ptr(ox, f8),
                    ptr(oP, f8) if keep else None, ptr(oz, np.int64), ptr(ov, f8),
                    ptr(onu, f8), ptr(oS, f8), ptr(oupd, np.bool_))
+        if rc == -2:
+            msg = f'C loop: built for other orders than {n1}+{n - n1}'
+            raise ValueError(msg)
         if rc != 0:
             raise MemoryError('C loop: out of memory')
         return float(opv[0]), float(opv[1])

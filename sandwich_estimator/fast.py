@@ -15,8 +15,9 @@ they are tested against (to 1e-12, ``reference=True``):
   :data:`MAX_UNROLLED_ORDER` states; compiled once, 1–25 s, then cached on disk), or
   :func:`_kernel_loop` for any orders.  Without numba, the scalar kernel's loop.
 * the same loop in C (:mod:`.cloop`, backend ``c``), built with the system's C compiler on
-  first use and loaded with ctypes in about a millisecond: what ``auto`` takes for long
-  sequences before numba is loaded (:func:`auto_backend`).
+  first use (once per model orders) and loaded with ctypes in about a millisecond: what
+  ``auto`` takes for long sequences, unless numba is loaded and the model has at most 4
+  states (:func:`auto_backend`).
 * :func:`run_batch` — many independent runs (Monte Carlo): the numba loop per run, or
   numpy vectorised over the batch.
 
@@ -1032,21 +1033,25 @@ def _truth_arrays(mode: str, N: int, zones: Any, v_prev: Any) -> tuple[np.ndarra
 
 
 #: ``auto`` takes the C loop (:mod:`.cloop`) for sequences at least this long: loading it
-#: costs ≈ 1 ms once built (the first build on a machine ≈ 0.3 s), the scalar loop ≈ 2.5 µs
-#: per sample
+#: costs ≈ 1 ms once built (the first build for the model's orders on a machine 0.3–0.8 s),
+#: the scalar loop ≈ 2.5 µs per sample
 C_MIN_SAMPLES = 1000
 
 
 def auto_backend(spec: KernelSpec, N: int) -> str:
     """The backend ``auto`` picks for ``N`` samples (every one gives the same numbers, bit
-    for bit): numba's loop once numba is loaded; else the C loop for ``C_MIN_SAMPLES`` or
-    more where it can be built, and for any number once it is loaded; else numba for long
-    sequences (its import, ≈ 1 s, pays off only there); else the generated scalar loop."""
+    for bit): the C loop (:func:`cloop.loop_for`, compiled for the model's orders) for
+    ``C_MIN_SAMPLES`` or more where it can be built, and for any number once it is loaded;
+    but numba's loop written out for the orders where numba is loaded and the model has at
+    most 4 states (there it is faster still: ≈ 0.075 against 0.115 µs a step at the X axis's
+    orders); else numba for long sequences (its import, ≈ 1 s, pays off only there); else
+    the generated scalar loop."""
     from . import cloop
 
     loaded = _NUMBA.get('loop') is not None
-    if not loaded and (N >= C_MIN_SAMPLES or cloop.loaded()) and spec.n <= cloop.MAX_STATES \
-            and cloop.loop() is not None:
+    if not (loaded and spec.n <= 4) \
+            and (N >= C_MIN_SAMPLES or cloop.loaded(spec.n1, spec.n2)) \
+            and cloop.loop_for(spec.n1, spec.n2) is not None:
         return 'c'
     if (N >= NUMBA_MIN_SAMPLES or loaded) and have_numba():
         # compiling a loop for these orders takes 1–25 s once (then it is on disk)
@@ -1100,10 +1105,10 @@ def run_sequence(spec: KernelSpec, mode: str, x: np.ndarray, P: np.ndarray, o_pr
     if backend == 'c':
         from . import cloop
 
-        loop = cloop.loop() if spec.n <= cloop.MAX_STATES else None
+        loop = cloop.loop_for(spec.n1, spec.n2)
         if loop is None:
-            why = cloop.why_not() or f'more than {cloop.MAX_STATES} states'
-            msg = f'backend c: {why}'
+            why = cloop.why_not() if spec.n <= cloop.MAX_STATES else None
+            msg = f'backend c: {why or f"more than {cloop.MAX_STATES} states"}'
             raise ConfigError(msg)
     elif backend in ('numba', 'numba-generic'):
         loop = numba_loop()

@@ -591,3 +591,20 @@ def excitation_sample(kind: str, k: int) -> float:
         return -0.02005 + 0.6 * s + 0.47305 * math.sin(2.0 * math.pi * k / 50.0)
     msg = f'excitation: expected one of {", ".join(EXCITATIONS)}, found {kind!r}'
     raise ValueError(msg)
+
+
+def random_model(n1: int, n2: int, seed: int = 0) -> SandwichModel:
+    """A stable random sandwich model of the given orders: dense subsystems (spectral radius
+    0.8), for the benchmark's order sweep and the C loop's self-check at those orders."""
+    rng = np.random.default_rng(seed)
+
+    def stable(n: int) -> np.ndarray:
+        A = rng.normal(size=(n, n))
+        return A * 0.8 / max(1e-9, float(np.max(np.abs(np.linalg.eigvals(A)))))
+
+    n = n1 + n2
+    return SandwichModel(
+        name=f'random_{n1}x{n2}', sample_time=0.01, velocity_scale=1.0,
+        A11=stable(n1), B11=rng.normal(size=n1), C1=rng.normal(size=n1) / math.sqrt(n1),
+        backlash=Backlash(1.0, 0.9, 0.1, 0.12), A22=stable(n2), B22=rng.normal(size=n2),
+        C2=rng.normal(size=n2), Q=1e-4 * np.eye(n), R=1e-3, x0=np.zeros(n), P0=np.eye(n))

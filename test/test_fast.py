@@ -245,6 +245,102 @@ def test_c_loop_is_bit_identical_at_higher_orders_and_long_runs(orders: tuple[in
         assert (a.o_prev, a.v_prev) == (b.o_prev, b.v_prev)
 
 
+@needs_cc
+@pytest.mark.parametrize('orders', [(1, 1), (2, 3), (4, 4), (1, 9), (6, 6), (16, 16)])
+def test_the_c_loop_for_fixed_orders_equals_the_generic_c_loop_bit_for_bit(
+        orders: tuple[int, int]) -> None:
+    """The loop compiled for the model's orders (rows of 4-double vectors, padded where the
+    order is not a multiple of 4; up to MAX_ORDER_STATES) against the loop for any orders,
+    every output of every sample, each mode, the truth's zones for the oracle."""
+    n1, n2 = orders
+    assert n1 + n2 <= cloop.MAX_ORDER_STATES
+    fixed, generic = cloop.order_loop(n1, n2), cloop.loop()
+    assert fixed is not None and generic is not None, cloop.why_not_order(n1, n2)
+    m, u, y, sim = scenario(7, 400, random_model(12, n1, n2))
+    spec = SwitchedKalmanFilter(m, 'mkf')._spec
+    vprev = np.asarray(sim.v_prev, dtype=float)
+    for mode in MODES:
+        outs = []
+        for loop in (fixed, generic):
+            x, P = m.x0.copy(), np.triu(m.P0) + np.triu(m.P0, 1).T
+            o = [np.empty((len(u), m.n)), np.empty((len(u), m.n, m.n)),
+                 np.empty(len(u), dtype=np.int64), np.empty(len(u)), np.empty(len(u)),
+                 np.empty(len(u)), np.empty(len(u), dtype=np.bool_)]
+            end = loop(fast.MODE_CODES[mode], spec.A, spec.B, spec.C, spec.C1, spec.B22,
+                       spec.eta1, spec.eta3, spec.Q, spec.R, spec.m1, spec.m2, spec.D1,
+                       spec.D2, n1, x, P, 0.0, 0.0, np.ascontiguousarray(u),
+                       np.ascontiguousarray(y), np.asarray(sim.zone, dtype=np.int64),
+                       vprev, *o)
+            outs.append((end, x, P, o))
+        (e1, x1, P1, o1), (e2, x2, P2, o2) = outs
+        assert e1 == e2
+        for a, b in zip([x1, P1, *o1], [x2, P2, *o2]):
+            np.testing.assert_array_equal(a, b, err_msg=f'{orders} {mode}')
+    assert len(set(o2[2].tolist())) >= 2              # the zones switched (mkf's, last mode)
+    with pytest.raises(ValueError, match='built for other orders'):
+        fixed(0, spec.A, spec.B, spec.C, spec.C1, spec.B22, spec.eta1, spec.eta3, spec.Q,
+              spec.R, spec.m1, spec.m2, spec.D1, spec.D2, n1 + 1, x1, P1, 0.0, 0.0,
+              u[:3].copy(), y[:3].copy(), np.ones(3, dtype=np.int64), np.zeros(3),
+              *[a[:3] for a in o1])
+
+
+@needs_cc
+def test_the_c_backend_takes_the_loop_for_the_orders_else_the_generic_one(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Up to MAX_ORDER_STATES states the c backend runs the loop compiled for the orders;
+    beyond, or where that cannot be built, the loop for any orders, with the same numbers."""
+    assert cloop.loop_for(6, 6) is cloop.order_loop(6, 6) is not None
+    big = (cloop.MAX_ORDER_STATES - 5, 6)
+    assert cloop.order_loop(*big) is None and cloop.loop_for(*big) is cloop.loop()
+    assert f'takes 2 to {cloop.MAX_ORDER_STATES}' in (cloop.why_not_order(*big) or '')
+    m, u, y, _ = scenario(4, 150, random_model(3, 3, 2))
+    est = SwitchedKalmanFilter(m, 'mkf')
+    args = (est._spec, 'mkf', est.x, est.P, est.o_prev, est.v_prev, u, y)
+    a = fast.run_sequence(*args, backend='c')
+    monkeypatch.setattr(cloop, 'order_loop', lambda n1, n2: None)
+    assert cloop.loop_for(3, 2) is cloop.loop()
+    b = fast.run_sequence(*args, backend='c')
+    assert_runs_agree(b.result, a.result, exact=True)
+    np.testing.assert_array_equal(a.P, b.P)
+
+
+def test_the_loop_for_fixed_orders_is_built_for_avx2_only_where_the_cpu_has_it() -> None:
+    """-mavx2 only on an x86-64 CPU whose /proc/cpuinfo flags name avx2; the flags are
+    part of the cache key, so a cache shared with an older CPU never hands it AVX2 code."""
+    import os
+    with_avx2 = 'processor\t: 0\nflags\t\t: fpu sse2 avx fma avx2 bmi2\n'
+    without = 'processor\t: 0\nflags\t\t: fpu sse2 avx\n'
+    assert cloop.cpu_has_avx2(with_avx2) and not cloop.cpu_has_avx2(without)
+    assert not cloop.cpu_has_avx2('processor\t: 0\n')
+    assert '-mavx2' not in cloop.order_flags(without)
+    x86 = os.uname().machine in ('x86_64', 'AMD64')
+    assert ('-mavx2' in cloop.order_flags(with_avx2)) == x86
+    for flags in (cloop.order_flags(with_avx2), cloop.order_flags(without)):
+        assert {'-O3', '-ffp-contract=off', '-fno-fast-math'} <= set(flags)
+    if x86 and cloop.compiler():
+        cc = cloop.compiler()
+        assert cc is not None
+        keys = {cloop._library(cc, 'src', 'stem', cloop.order_flags(c)) for c in (with_avx2, without)}
+        assert len(keys) == 2
+
+
+@needs_cc
+def test_auto_keeps_numba_once_loaded_up_to_4_states_and_the_c_loop_beyond(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """With numba loaded its loop written out for the orders is the faster up to 4 states
+    (≈ 0.065 against 0.08 µs a step at the X axis's); beyond, the C loop for the orders
+    (0.41 µs at 6+6 against the generic numba loop's 1.5)."""
+    monkeypatch.setattr(fast, '_NUMBA', {'loop': object()})    # as if numba were loaded
+    monkeypatch.setattr(fast, 'have_numba', lambda: True)
+    small = SwitchedKalmanFilter(load_model('xaxis'), 'mkf')._spec
+    big = SwitchedKalmanFilter(random_model(1, 6, 6), 'mkf')._spec
+    assert fast.auto_backend(small, fast.C_MIN_SAMPLES) == 'numba'
+    assert fast.auto_backend(big, fast.C_MIN_SAMPLES) == 'c'
+    assert fast.auto_backend(big, 10) == 'c'                     # its loop is loaded now
+    monkeypatch.setenv('SANDWICH_NO_CC', '1')
+    assert fast.auto_backend(big, fast.C_MIN_SAMPLES) in ('numba', 'numba-generic')
+
+
 def test_auto_takes_the_c_loop_for_long_runs_and_falls_back_without_it(
         monkeypatch: pytest.MonkeyPatch) -> None:
     m = load_model('xaxis')
@@ -297,6 +393,30 @@ def test_a_c_loop_that_is_not_bit_identical_is_rejected_once_built(
     assert not list(tmp_path.rglob('*.so'))
     monkeypatch.setattr(cloop, '_STATE', {})                   # another process: not rebuilt
     assert cloop.loop() is None and str(rejected) in (cloop.why_not() or '')
+
+
+@needs_cc
+def test_a_c_loop_for_fixed_orders_that_is_not_bit_identical_is_rejected(
+        monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """Its fresh build is checked on a random model of its own orders; one that is off by
+    an ulp is set aside, and the c backend then runs the loop for any orders."""
+    from sandwich_estimator.model import random_model as model_of_orders
+    good = cloop.order_loop(3, 2)
+    assert good is not None and cloop._self_check(good, model_of_orders(3, 2)) == ''
+
+    def off_by_one_ulp(*args: Any) -> tuple[float, float]:
+        end = good(*args)
+        args[-3][5] = np.nextafter(args[-3][5], np.inf)
+        return end
+    generic = cloop.loop()
+    monkeypatch.setattr(cloop, '_ORDER_STATE', {})
+    monkeypatch.setenv('SANDWICH_CACHE_DIR', str(tmp_path))
+    monkeypatch.setattr(cloop, 'load', lambda lib: off_by_one_ulp)
+    assert cloop.order_loop(3, 2) is None
+    assert 'orders 3+2' in (cloop.why_not_order(3, 2) or '')
+    assert 'not bit-identical: mode 0 differs' in (cloop.why_not_order(3, 2) or '')
+    assert [p.name.startswith('sandwich_cloop_3_2_') for p in tmp_path.rglob('*.rejected')] == [True]
+    assert cloop.loop_for(3, 2) is generic is not None
 
 
 @needs_numba
