@@ -591,6 +591,10 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
             co.ratio = co.median / best.median if slower else best.median / co.median
             co.ratio_to = f'{"slower" if slower else "faster"} than the {label}'
     extra['unrolled_up_to_states'] = fast.MAX_UNROLLED_ORDER
+    if c_ok:                                          # what the c backend's rows ran
+        why = cloop.why_not_order(model.n1, model.n2)
+        extra['c_backend'] = (f'for any orders ({why})' if why else
+                              f'compiled for the orders, {" ".join(cloop.order_flags()[:2])}')
     return rows, extra
 
 
