@@ -304,6 +304,36 @@ def test_the_c_backend_takes_the_loop_for_the_orders_else_the_generic_one(
     np.testing.assert_array_equal(a.P, b.P)
 
 
+@needs_cc
+def test_a_compiler_without_vector_types_leaves_the_c_backend_its_loop_for_any_orders(
+        monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    """A compiler that cannot build the loop for the orders (here: one that refuses GCC's
+    vector types) is a reason, and the c backend runs the loop for any orders instead,
+    with the same numbers."""
+    real = cloop.compiler()
+    fake = tmp_path / 'cc'
+    fake.write_text('#!/bin/sh\nfor a; do case "$a" in *.c) if grep -q vector_size "$a"; then '
+                    'echo "error: vector_size is not supported" >&2; exit 1; fi;; esac; done\n'
+                    f'exec {real} "$@"\n')
+    fake.chmod(0o755)
+    m, u, y, _ = scenario(3, 120, load_model('xaxis'))
+    est = SwitchedKalmanFilter(m, 'mkf')
+    args = (est._spec, 'mkf', est.x, est.P, est.o_prev, est.v_prev, u, y)
+    want = fast.run_sequence(*args, backend='scalar', scalar=est._scalar)
+    monkeypatch.setenv('CC', str(fake))
+    monkeypatch.setenv('SANDWICH_CACHE_DIR', str(tmp_path / 'cache'))
+    monkeypatch.setattr(cloop, '_STATE', {})
+    monkeypatch.setattr(cloop, '_ORDER_STATE', {})
+    assert cloop.order_loop(2, 2) is None
+    assert 'vector_size is not supported' in (cloop.why_not_order(2, 2) or '')
+    generic = cloop.loop()
+    assert generic is not None and cloop.loop_for(2, 2) is generic
+    got = fast.run_sequence(*args, backend='c')
+    assert_runs_agree(got.result, want.result, exact=True)
+    [lib] = (tmp_path / 'cache').rglob('*.so')
+    assert lib.name.startswith('sandwich_cloop_') and not lib.name.startswith('sandwich_cloop_2_2')
+
+
 def test_the_loop_for_fixed_orders_is_built_for_avx2_only_where_the_cpu_has_it() -> None:
     """-mavx2 only on an x86-64 CPU whose /proc/cpuinfo flags name avx2; the flags are
     part of the cache key, so a cache shared with an older CPU never hands it AVX2 code."""
