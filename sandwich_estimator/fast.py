@@ -1043,9 +1043,9 @@ def auto_backend(spec: KernelSpec, N: int) -> str:
     for bit): the C loop (:func:`cloop.loop_for`, compiled for the model's orders) for
     ``C_MIN_SAMPLES`` or more where it can be built, and for any number once it is loaded;
     but numba's loop written out for the orders where numba is loaded and the model has at
-    most 4 states (there it is faster still: ≈ 0.075 against 0.115 µs a step at the X axis's
-    orders); else numba for long sequences (its import, ≈ 1 s, pays off only there); else
-    the generated scalar loop."""
+    most 4 states (there it is as fast or a little faster: ≈ 0.065 against 0.08 µs a step
+    at the X axis's orders); else numba for long sequences (its import, ≈ 1 s, pays off
+    only there); else the generated scalar loop."""
     from . import cloop
 
     loaded = _NUMBA.get('loop') is not None
