@@ -446,7 +446,7 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
     numba_ok = fast.have_numba()
     from . import cloop
 
-    c_ok = cloop.loop() is not None
+    c_ok = cloop.loop_for(model.n1, model.n2) is not None    # what the c backend runs
 
     def per_step(fn: Callable[[], Any], count: int) -> Callable[[], float]:
         def run() -> float:

@@ -47,11 +47,44 @@ MAX_STATES = 64
 #: how the shared object is built: IEEE arithmetic as written (no -ffast-math, no FMA)
 FLAGS = ('-O2', '-ffp-contract=off', '-fno-fast-math', '-shared', '-fPIC')
 
+#: the scalar parts of a sample, the same in both loops (C macros over the state array X:
+#: the loop for any orders keeps x itself, the loop for fixed orders a padded copy xs)
+SHARED = r'''
+/* the gate of eq. (14) on the prior: no update in zone 1 or 3 (mkf_paper) */
+#define GATE(X) \
+    if (mode == 1 && have) { \
+        double o = 0.0; \
+        for (int c = 0; c < n1; ++c) o += C1[c] * (X)[c]; \
+        double d = o - op; \
+        if ((o > vp / m1 + D1 && d >= 0.0) || (o < vp / m2 - D2 && d < 0.0)) doit = 0; \
+    }
+/* o = C1 x1 of the posterior; the zone z and v of the sample, vpe the v[k-1] of eta_2 */
+#define ZONE(X) \
+    double o = 0.0, v, vpe = 0.0; \
+    int64_t z; \
+    for (int c = 0; c < n1; ++c) o += C1[c] * (X)[c]; \
+    if (mode == 2) { z = 0; v = o; } \
+    else if (mode == 3) { \
+        z = TZ[k]; vpe = TV[k]; \
+        v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe); \
+    } else { \
+        double d = o - op; \
+        vpe = vp; \
+        if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); } \
+        else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); } \
+        else { z = 2; v = vp; } \
+    } \
+    oz[k] = z; ov[k] = v;
+/* b of row i of x- = A_z x + b: B u, eta_1, eta_3, eta_2 = B22 v[k-1], or 0 (the kf) */
+#define DRIVE(i) ((i) < n1 ? B[i] * u : z == 1 ? eta1[(i) - n1] : z == 3 ? eta3[(i) - n1] \
+                  : z == 2 ? B22[(i) - n1] * vpe : 0.0)
+'''
+
 SOURCE = r'''
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
-/* The whole-sequence loop of sandwich_estimator.fast._kernel_loop, in C: the same
+''' + SHARED + r'''/* The whole-sequence loop of sandwich_estimator.fast._kernel_loop, in C: the same
    operations in the same order (see there).  Returns 0, or -1 if out of memory. */
 int run(int mode, int n, int n1, const double *A, const double *B, const double *C,
         const double *C1, const double *B22, const double *eta1, const double *eta3,
@@ -77,12 +110,7 @@ int run(int mode, int n, int n1, const double *A, const double *B, const double 
     for (int64_t k = 0; k < N; ++k) {
         double u = U[k], y = Y[k];
         int have = (y - y == 0.0), doit = have;
-        if (mode == 1 && have) {                     /* the gate of eq. (14) on the prior */
-            double o = 0.0;
-            for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
-            double d = o - op;
-            if ((o > vp / m1 + D1 && d >= 0.0) || (o < vp / m2 - D2 && d < 0.0)) doit = 0;
-        }
+        GATE(x)
         for (int i = 0; i < n; ++i) h[i] = 0.0;      /* h = P C^T */
         for (int j = n1; j < n; ++j)
             for (int i = 0; i < n; ++i) h[i] += C[j] * P[j * n + i];
@@ -112,32 +140,14 @@ int run(int mode, int n, int n1, const double *A, const double *B, const double 
         if (keepP)
             for (int i = 0; i < n * n; ++i) oP[k * n * n + i] = P[i];
         onu[k] = nu; oS[k] = S; oupd[k] = (unsigned char)doit;
-        double o = 0.0, v, vpe = 0.0;
-        int64_t z;
-        for (int c = 0; c < n1; ++c) o += C1[c] * x[c];
-        if (mode == 2) { z = 0; v = o; }
-        else if (mode == 3) {
-            z = TZ[k]; vpe = TV[k];
-            v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe);
-        } else {
-            double d = o - op;
-            vpe = vp;
-            if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); }
-            else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); }
-            else { z = 2; v = vp; }
-        }
-        oz[k] = z; ov[k] = v;
+        ZONE(x)
         const double *Az = A + z * n * n;            /* x- = A_z x + b,  G = A_z P */
         int lo2 = z == 2 ? n1 : 0;
         for (int i = 0; i < n; ++i) {
             int lo = i >= n1 ? lo2 : 0, hi = i < n1 ? n1 : n;
             double t = 0.0, b;
             for (int j = lo; j < hi; ++j) t += Az[i * n + j] * x[j];
-            if (i < n1) b = B[i] * u;
-            else if (z == 1) b = eta1[i - n1];
-            else if (z == 3) b = eta3[i - n1];
-            else if (z == 2) b = B22[i - n1] * vpe;
-            else b = 0.0;
+            b = DRIVE(i);
             xn[i] = t + b;
             for (int l = 0; l < n; ++l) G[i * n + l] = 0.0;
             for (int j = lo; j < hi; ++j)
@@ -174,7 +184,7 @@ ORDER_SOURCE = r"""
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
-/* The loop of SOURCE for the orders FN = n1 + n2 and FN1 = n1, fixed when it is compiled
+""" + SHARED + r"""/* The loop of SOURCE for the orders FN = n1 + n2 and FN1 = n1, fixed when it is compiled
    (defined before this text).  The same operations in the same order, element by element;
    what differs is the layout: the matrices are kept as rows of NV vectors of 4 doubles
    (padded with zeros, which never enter a real entry), so that the compiler, knowing every
@@ -247,12 +257,7 @@ int run(int mode, int n_arg, int n1_arg, const double *A, const double *B, const
     for (int64_t k = 0; k < N; ++k) {
         double u = U[k], y = Y[k];
         int have = (y - y == 0.0), doit = have;
-        if (mode == 1 && have) {                     /* the gate of eq. (14) on the prior */
-            double o = 0.0;
-            for (int c = 0; c < n1; ++c) o += C1[c] * xs[c];
-            double d = o - op;
-            if ((o > vp / m1 + D1 && d >= 0.0) || (o < vp / m2 - D2 && d < 0.0)) doit = 0;
-        }
+        GATE(xs)
         for (int w = 0; w < NV; ++w) h[w] = bc(0.0); /* h = P C^T */
         for (int j = n1; j < n; ++j) {
             v4 c = bc(C[j]);
@@ -289,31 +294,13 @@ int run(int mode, int n_arg, int n1_arg, const double *A, const double *B, const
         if (keepP)
             for (int i = 0; i < n; ++i) memcpy(oP + (k * n + i) * n, Pp[i], sizeof(double) * n);
         onu[k] = nu; oS[k] = S; oupd[k] = (unsigned char)doit;
-        double o = 0.0, v, vpe = 0.0;
-        int64_t z;
-        for (int c = 0; c < n1; ++c) o += C1[c] * xs[c];
-        if (mode == 2) { z = 0; v = o; }
-        else if (mode == 3) {
-            z = TZ[k]; vpe = TV[k];
-            v = z == 1 ? m1 * (o - D1) : (z == 3 ? m2 * (o + D2) : vpe);
-        } else {
-            double d = o - op;
-            vpe = vp;
-            if (o > vp / m1 + D1 && d >= 0.0) { z = 1; v = m1 * (o - D1); }
-            else if (o < vp / m2 - D2 && d < 0.0) { z = 3; v = m2 * (o + D2); }
-            else { z = 2; v = vp; }
-        }
-        oz[k] = z; ov[k] = v;
+        ZONE(xs)
         const double *Az = A + z * n * n;            /* x- = A_z x + b */
         for (int i = 0; i < n; ++i) {
             int lo = i >= n1 && z == 2 ? n1 : 0, hi = i < n1 ? n1 : n;
             double t = 0.0, b;
             for (int j = lo; j < hi; ++j) t += Az[i * n + j] * xs[j];
-            if (i < n1) b = B[i] * u;
-            else if (z == 1) b = eta1[i - n1];
-            else if (z == 3) b = eta3[i - n1];
-            else if (z == 2) b = B22[i - n1] * vpe;
-            else b = 0.0;
+            b = DRIVE(i);
             xn[i] = t + b;
         }
         if (z == 2) PREDICT(n1, (n1 + 3) / 4)        /* G = A_z P, P- = G A_z^T + Q */
