@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from . import cdr, fast, topics
+from . import cdr, fast, heap, topics
 from .errors import BagError, ConfigError, SandwichError
 from .filters import FilterConfig, make_estimator
 from .model import ZONES, SandwichModel, excitation_input, load_model, model_from_dict
@@ -732,9 +732,12 @@ def read_joint_states(path: str | Path, *, joint: str | None = None,
 
     def cat(attr: str, dtype: Any) -> np.ndarray:
         return np.concatenate([getattr(b, attr) for b in parts]).astype(dtype, copy=False)
-    return JointSamples(reader.topic, reader.joint, cat('stamp_ns', np.int64), cat('u', float),
-                        cat('velocity', float), cat('log_ns', np.int64), reader.messages,
-                        dict(reader.malformed))
+    samples = JointSamples(reader.topic, reader.joint, cat('stamp_ns', np.int64),
+                           cat('u', float), cat('velocity', float), cat('log_ns', np.int64),
+                           reader.messages, dict(reader.malformed))
+    parts.clear()
+    heap.give_back()
+    return samples
 
 
 class JointBlock(NamedTuple):
@@ -1777,9 +1780,10 @@ class _Rows:
         if self.first is None or int(log_ns[at]) < self.first[0]:
             self.first = (int(log_ns[at]), list(names))
         if rows.shape[1] == self.width:
-            self.logs.frombytes(np.ascontiguousarray(log_ns, dtype='<i8').tobytes())
-            self.ints.frombytes(np.ascontiguousarray(ints, dtype='<i8').tobytes())
-            self.values.frombytes(np.ascontiguousarray(rows, dtype='<f8').tobytes())
+            # through a byte view of each array: no bytes copy of it on the way
+            self.logs.frombytes(_byte_view(log_ns, '<i8'))
+            self.ints.frombytes(_byte_view(ints, '<i8'))
+            self.values.frombytes(_byte_view(rows, '<f8'))
         else:
             self.other.extend((self.count + k, int(lg), int(i), np.array(r, dtype=float))
                               for k, (lg, i, r) in enumerate(zip(log_ns.tolist(),
@@ -1818,6 +1822,14 @@ class _Rows:
         arrival = np.argsort(order, kind='stable')
         return all_logs[arrival], all_ints[arrival], all_rows[arrival]
 
+
+def _byte_view(values: np.ndarray, dtype: str) -> memoryview:
+    """The bytes of ``values`` as ``dtype``, C-ordered: a view where they already are."""
+    return np.ascontiguousarray(values, dtype=dtype).reshape(-1).view(np.uint8).data
+
+
+#: rows of a chunk's payloads whose fixed bytes :meth:`_TemplateRows.reduce` compares at once
+CHECK_ROWS = 512
 
 #: how each kind of topic is reduced to a :class:`_Rows` row: (integer, float64 row, names)
 _JOINT_ROW = 'joint'          #: header stamp, position, names
@@ -1905,8 +1917,11 @@ class _TemplateRows:
         ok = lengths == self.length
         idx = np.flatnonzero(ok)                  # the payloads of the template's length
         M = cdr.gather(buf, starts[idx], self.length)
-        if idx.shape[0]:
-            ok[idx] = np.all(M[:, self.fixed] == self.expect, axis=1)
+        # the bytes outside the value fields compared a block of rows at a time: the copy
+        # and the comparison of all of a chunk's rows at once took twice M's size again
+        for r in range(0, idx.shape[0], CHECK_ROWS):
+            ok[idx[r:r + CHECK_ROWS]] = np.all(M[r:r + CHECK_ROWS][:, self.fixed] == self.expect,
+                                               axis=1)
         bad = 0
         k = 0
         edges = np.flatnonzero(np.diff(np.concatenate([[-1], ok.astype(np.int8), [-1]])))
@@ -2099,11 +2114,15 @@ def read_truth(path: str | Path, *, namespace: str = '') -> TruthSeries:
     if not data[state_t].count:
         msg = f'{path}: topic {state_t} has no messages'
         raise BagError(msg)
-    names, stamps, ref_log, x = _joint_rows(data[state_t])
-    zone = _headerless(data.get(zone_t, _Rows()), ref_log, len(stamps), 0, np.int64)
-    v = _headerless(data.get(v_t, _Rows()), ref_log, len(stamps), math.nan, float)
-    order = np.argsort(stamps, kind='stable')
-    return TruthSeries(stamps[order], names, x[order], zone[order], v[order])
+    names, stamps, ref_log, x = _joint_rows(data.pop(state_t))
+    zone = _headerless(data.pop(zone_t, _Rows()), ref_log, len(stamps), 0, np.int64)
+    v = _headerless(data.pop(v_t, _Rows()), ref_log, len(stamps), math.nan, float)
+    del data, ref_log
+    if not np.all(stamps[1:] >= stamps[:-1]):   # by stamp; in order already: no copies
+        order = np.argsort(stamps, kind='stable')
+        stamps, x, zone, v = stamps[order], x[order], zone[order], v[order]
+    heap.give_back()
+    return TruthSeries(stamps, names, x, zone, v)
 
 
 @dataclass(frozen=True)
@@ -2217,6 +2236,8 @@ def read_estimates(path: str | Path, *, covariance: bool = True) -> dict[str, Es
                                  take(v), take(nu), take(S),
                                  filters.get(source if source is not None else ns),
                                  take(probs), source)
+    data.clear()
+    heap.give_back()
     return out
 
 

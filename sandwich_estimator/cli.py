@@ -217,25 +217,18 @@ def _largest_named(words: Sequence[str]) -> int:
 
 
 def _lean_heap() -> bool:
-    """Fix glibc's malloc thresholds at their documented defaults (128 KiB), which glibc
-    otherwise raises as large blocks are freed: a bag's chunks (≈ 1 MiB each, decompressed)
-    then stay mapped only while they are read, instead of leaving 1 MiB holes in the heap.
-    Peak memory of ``sandwich evaluate`` with a 0.8 MB truth bag, above the same command
-    with a 0.1 MB one, in fresh processes: 1.06-1.40 MiB, against 1.34-1.70 without
-    (``estimate``: 1.20-1.40 against 0.97-1.33, no gain; doc/limits.md).  It costs time
-    where arrays of more than 128 KiB come and go (identify on a 4 MB bag: 9.4-10.2 s
-    against 8.0-9.5 s; on a 20 MB one 33 s against 25-30 s), so only small inputs get it
-    (:data:`LEAN_HEAP_BYTES`; none measurable on a 1.9 MB bag).  False where the C library
-    has no ``mallopt`` (not glibc)."""
-    import ctypes
+    """:func:`.heap.lean`: glibc's malloc thresholds fixed at 128 KiB, and the whole-bag
+    readers' free memory given back when they return.  Peak memory of ``sandwich evaluate``
+    with a 0.8 MB truth bag, above the same command with a 0.1 MB one, in fresh processes:
+    1.06-1.40 MiB with the thresholds alone, against 1.34-1.70 without them; with the free
+    memory given back as well (and the fixed bytes compared in blocks) 0.79-0.93 MiB
+    (doc/limits.md).  It costs time where arrays of more than 128 KiB come and go (identify
+    on a 4 MB bag: 9.4-10.2 s against 8.0-9.5 s; on a 20 MB one 33 s against 25-30 s), so
+    only small inputs get it (:data:`LEAN_HEAP_BYTES`; none measurable on a 1.9 MB bag).
+    False where the C library has no ``mallopt`` (not glibc)."""
+    from . import heap
 
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3          # glibc's <malloc.h>
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    return bool(mallopt(m_mmap_threshold, 128 << 10)) and bool(mallopt(m_trim_threshold, 128 << 10))
+    return heap.lean()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

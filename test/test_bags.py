@@ -295,6 +295,23 @@ def test_rows_keep_the_numbers_of_every_message_whatever_its_width() -> None:
     assert empty.count == 0 and empty.table(3)[2].shape == (0, 3)
 
 
+def test_rows_added_many_at_once_equal_rows_added_one_by_one() -> None:
+    """``_Rows.add_many`` (a chunk's conforming payloads, from views into it: strided,
+    of other integer widths, or no values at all) keeps what ``add`` keeps row by row."""
+    rng = np.random.default_rng(3)
+    block = rng.normal(size=(7, 6))
+    for vals, logs, ints in ((block[:, ::2], np.arange(7, dtype=np.int32)[::-1],
+                              np.arange(7, dtype=np.uint32) * 3),
+                             (np.zeros((5, 0)), np.arange(5), np.arange(5))):
+        many, one = bags._Rows(), bags._Rows()
+        many.add_many(logs, ints, vals, ['n'] * vals.shape[1])
+        for lg, i, r in zip(logs.tolist(), ints.tolist(), vals):
+            one.add(lg, i, r, ['n'] * vals.shape[1])
+        assert many.count == one.count == vals.shape[0] and many.first == one.first
+        for a, b in zip(many.table(), one.table()):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
 def _odd_estimate_bag(path: Path) -> Path:
     """An estimate bag as a recorder might leave it: most messages of one structure, some
     not (other names or lengths, a covariance with a data_offset, an unpadded and a padded

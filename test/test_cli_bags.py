@@ -325,3 +325,31 @@ def test_a_command_reading_small_bags_keeps_its_heap_lean(tmp_path: Path, monkey
     code = 'from sandwich_estimator import cli; print(cli._lean_heap())'
     proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
     assert proc.stdout.strip() == 'True'
+
+
+def test_the_whole_bag_readers_give_free_memory_back_only_in_a_lean_heap(
+        tmp_path: Path, monkeypatch: Any) -> None:
+    """``read_truth``, ``read_joint_states`` and ``read_estimates`` trim the heap as they
+    return (``heap.give_back``), which does nothing unless ``heap.lean`` succeeded in the
+    process; in a fresh process on this glibc ``heap.lean`` succeeds and gets the trim."""
+    from sandwich_estimator import heap
+
+    trims: list[int] = []
+    monkeypatch.setattr(heap, '_trim', lambda pad: trims.append(pad) or 1)
+    src = tmp_path / 'src'
+    bags.write_experiment(src, bags.SCENARIOS['xaxis_square_sine'], samples=300)
+    est = tmp_path / 'est'
+    assert cli.main(['estimate', str(src), '--out', str(est), '--quiet']) == 0
+    trims.clear()
+    bags.read_truth(src)
+    assert trims == [0]
+    bags.read_joint_states(src)
+    bags.read_estimates(est)
+    assert trims == [0, 0, 0]
+    monkeypatch.setattr(heap, '_trim', None)
+    heap.give_back()                                   # no lean heap: nothing to call
+    code = ('from sandwich_estimator import heap; '
+            'before = heap._trim; ok = heap.lean(); '
+            'print(before is None, ok, heap._trim is not None)')
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ['True', 'True', 'True']

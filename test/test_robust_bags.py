@@ -631,8 +631,10 @@ def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     0.80-0.96 of twice the input over 14 runs in a fresh install, 0.85-0.99 over 20 in
     another (the baseline the median of three runs), 0.83-0.97 over 3 in the development
     venv; the same command varies by up to 0.1 of it from run to run (address-space
-    randomisation, the page cache). What is left is one decompressed 1 MiB input chunk and
-    its compressed copy (doc/limits.md)."""
+    randomisation, the page cache). On an AMD EPYC, 2026-12-22: 0.90-0.97 (`evaluate`),
+    0.82-0.87 over 5 runs since the whole-bag readers trim the heap (`estimate` and the
+    replay loader the largest, `evaluate` 0.53-0.58). What is left is one decompressed
+    1 MiB input chunk and its compressed copy (doc/limits.md)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
             and not k.startswith('baseline') and (r['rc'] == 0 or _flipped(k))]
     assert read
