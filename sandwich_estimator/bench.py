@@ -12,7 +12,8 @@ Sections (each a list of rows with median, spread and ratios):
 * ``bag``      offline throughput of ``sandwich estimate`` on a one-hour bag it writes, against
   rosbags' own read + deserialize of that bag;
 * ``live``     latency from the ``joint_states`` stamp to ``~/state`` received in another
-  process, against a bare rclpy echo, inside a loopback-only network namespace;
+  process, against a bare rclpy echo (in :data:`LIVE_ROUNDS` alternating blocks of each),
+  inside a loopback-only network namespace;
 * ``load``     (only when asked for: ``--only load`` or ``--only all``; issue 5 item 13)
   the simulator at 20× the model's rate into an ``mkf`` estimator process for 60 s, then
   8 axes (/axis1 … /axis8, the node's default ``imm``, the model's rate) each with its own
@@ -774,6 +775,9 @@ LIVE_ROWS = ('bare rclpy echo latency, median, {rate}', 'estimator node latency,
              'estimator node added latency, median, {rate}', 'bare rclpy echo latency, p99, {rate}',
              'estimator node latency, p99, {rate}')
 
+#: blocks of echo and estimator samples, alternately, at each rate of the live section
+LIVE_ROUNDS = 6
+
 ECHO_NODE = """
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -1009,11 +1013,14 @@ def _live_child(opts: dict[str, Any]) -> dict[str, Any]:
         for rate_name, rate, count in plan:
             res: dict[str, Any] = {'echo_ms': [], 'estimator_ms': [], 'sent': 0,
                                    'echo_lost': 0, 'estimator_lost': 0}
-            for rnd in range(2):               # alternate, twice: load spreads over both
+            # alternate in LIVE_ROUNDS blocks each: a load that comes and goes on the
+            # machine spreads over both (two blocks each gave the 50 Hz difference -0.10 …
+            # 0.31 ms in three runs, six 0.16-0.27 ms in three, alternately)
+            for rnd in range(LIVE_ROUNDS):
                 for kind, pub in (('echo', pub_echo), ('estimator', pub_js)):
                     send(pub, rate, 20)        # warm-up (the estimator fills a stamp gap here)
                     time.sleep(0.2)
-                    stamps, _ = send(pub, rate, count // 2)
+                    stamps, _ = send(pub, rate, count // LIVE_ROUNDS)
                     lat = collect(kind, stamps, 3.0)
                     res[f'{kind}_ms'] += lat
                     res[f'{kind}_lost'] += len(stamps) - len(lat)
