@@ -633,7 +633,8 @@ def test_memory_of_a_successful_read_is_under_twice_the_input(results) -> None:
     venv; the same command varies by up to 0.1 of it from run to run (address-space
     randomisation, the page cache). On an AMD EPYC, 2026-12-22: 0.90-0.97 (`evaluate`),
     0.82-0.87 over 5 runs since the whole-bag readers trim the heap (`estimate` and the
-    replay loader the largest, `evaluate` 0.53-0.58). What is left is one decompressed
+    replay loader the largest, `evaluate` 0.53-0.58), 0.79-0.87 over 4 in a fresh clone
+    (the replay loader; `evaluate` 0.64-0.68). What is left is one decompressed
     1 MiB input chunk and its compressed copy (doc/limits.md)."""
     read = [r for k, r in results.items() if isinstance(k, str) and '/' in k
             and not k.startswith('baseline') and (r['rc'] == 0 or _flipped(k))]
