@@ -47,9 +47,19 @@ MAX_STATES = 64
 #: how the shared object is built: IEEE arithmetic as written (no -ffast-math, no FMA)
 FLAGS = ('-O2', '-ffp-contract=off', '-fno-fast-math', '-shared', '-fPIC')
 
-#: the scalar parts of a sample, the same in both loops (C macros over the state array X:
-#: the loop for any orders keeps x itself, the loop for fixed orders a padded copy xs)
+#: what both loops share: their run()'s arguments, and the scalar parts of a sample (C
+#: macros over the state array X: the loop for any orders keeps x itself, the loop for
+#: fixed orders a padded copy xs)
 SHARED = r'''
+/* the arguments of both loops' run(), as load() lists them in its argtypes; NN and NN1
+   name the state dimension and n1 */
+#define RUN_ARGS(NN, NN1) \
+    int mode, int NN, int NN1, const double *A, const double *B, const double *C, \
+    const double *C1, const double *B22, const double *eta1, const double *eta3, \
+    const double *Q, double R, double m1, double m2, double D1, double D2, \
+    double *x, double *P, double *opv, int64_t N, const double *U, const double *Y, \
+    const int64_t *TZ, const double *TV, int keepP, double *ox, double *oP, int64_t *oz, \
+    double *ov, double *onu, double *oS, unsigned char *oupd
 /* the gate of eq. (14) on the prior: no update in zone 1 or 3 (mkf_paper) */
 #define GATE(X) \
     if (mode == 1 && have) { \
@@ -86,12 +96,7 @@ SOURCE = r'''
 #include <stdlib.h>
 ''' + SHARED + r'''/* The whole-sequence loop of sandwich_estimator.fast._kernel_loop, in C: the same
    operations in the same order (see there).  Returns 0, or -1 if out of memory. */
-int run(int mode, int n, int n1, const double *A, const double *B, const double *C,
-        const double *C1, const double *B22, const double *eta1, const double *eta3,
-        const double *Q, double R, double m1, double m2, double D1, double D2,
-        double *x, double *P, double *opv, int64_t N, const double *U, const double *Y,
-        const int64_t *TZ, const double *TV, int keepP, double *ox, double *oP, int64_t *oz,
-        double *ov, double *onu, double *oS, unsigned char *oupd)
+int run(RUN_ARGS(n, n1))
 {
     double h[64], K[64], g[64], xn[64], acc[64];
     double *T = malloc(sizeof(double) * (size_t)(n * n * 2 + 4 * n * n));
@@ -230,12 +235,7 @@ typedef double v4 __attribute__((vector_size(32)));
         } \
     } }
 
-int run(int mode, int n_arg, int n1_arg, const double *A, const double *B, const double *C,
-        const double *C1, const double *B22, const double *eta1, const double *eta3,
-        const double *Q, double R, double m1, double m2, double D1, double D2,
-        double *x, double *P, double *opv, int64_t N, const double *U, const double *Y,
-        const int64_t *TZ, const double *TV, int keepP, double *ox, double *oP, int64_t *oz,
-        double *ov, double *onu, double *oS, unsigned char *oupd)
+int run(RUN_ARGS(n_arg, n1_arg))
 {
     enum { n = FN, n1 = FN1 };
     if (n_arg != n || n1_arg != n1) return -2;
