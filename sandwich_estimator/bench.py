@@ -432,6 +432,15 @@ def _beyond_step_candidates(model: Any, ul: list[float], yl: list[float], vel: l
     return out
 
 
+def _slower_or_faster(row: Row, other: Row) -> None:
+    """``row``'s ratio to ``other`` (both with a median), as "N× slower" or "N× faster than
+    the <other's loop>", the loop named by what follows the first ", " in its name."""
+    assert row.median and other.median
+    slower = row.median >= other.median
+    row.ratio = row.median / other.median if slower else other.median / row.median
+    row.ratio_to = f'{"slower" if slower else "faster"} than the {other.name.split(", ")[1]}'
+
+
 def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
     """Whole-sequence cost per sample: numba, the Python fallback, the reference, C."""
     from . import fast
@@ -580,17 +589,11 @@ def bench_sequence(model: Any, repeats: int, *, quick: bool, tmp: Path) -> tuple
         if cb is not None and cb.median:
             other = un if un is not None and un.median else ge
             if other is not None and other.median:
-                label = other.name.split(', ')[1]
-                slower = cb.median >= other.median
-                cb.ratio = cb.median / other.median if slower else other.median / cb.median
-                cb.ratio_to = f'{"slower" if slower else "faster"} than the {label}'
+                _slower_or_faster(cb, other)
         fastest = [r for r in (un, cb) if r is not None and r.median]
         best = min(fastest, key=lambda r: r.median or math.inf) if fastest else ge
         if co is not None and co.median and best is not None and best.median:
-            label = best.name.split(', ')[1]
-            slower = co.median >= best.median
-            co.ratio = co.median / best.median if slower else best.median / co.median
-            co.ratio_to = f'{"slower" if slower else "faster"} than the {label}'
+            _slower_or_faster(co, best)
     extra['unrolled_up_to_states'] = fast.MAX_UNROLLED_ORDER
     if c_ok:                                          # what the c backend's rows ran
         why = cloop.why_not_order(model.n1, model.n2)
